@@ -1,0 +1,32 @@
+# Set-up and the two front-door commands: `make demo` (the main job) and `make test`.
+# Each builds .venv on first use: the system library open3d needs, torch's CPU wheel, the package.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+OUT ?= out/demo
+
+.PHONY: install demo test bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml Makefile
+	@bash scripts/ensure_system_deps.sh
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	# torch first, pinned: on this machine the CPU wheel lies on disk; the project's range accepts it.
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[train,test]'
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m pipelines demo --out $(OUT)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_render.py
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

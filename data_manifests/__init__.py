@@ -1,0 +1,105 @@
+"""The data contract of the toolkit: shard schemas, shard writing, manifests, validation, datasets.
+
+Only numpy, pyarrow and the standard library are used here, so any consumer (the generator, the
+trainer, a notebook, pandas / polars / duckdb users) can depend on it.
+
+- :mod:`.schemas` -- Arrow schema of every shard kind (``SWEEPS``).
+- :mod:`.shards` -- :class:`ShardWriter`: atomic, deterministic Parquet shards.
+- :mod:`.manifest` -- :class:`Manifest` (``manifest.json``) and :func:`recover_shards`.
+- :mod:`.validate` -- :func:`validate_dataset` -> :class:`ValidationReport`.
+- :mod:`.datasets` -- :class:`DatasetDefinition` TOML files and :func:`assign_split`.
+"""
+
+from __future__ import annotations
+
+from .datasets import (
+    DatasetDefinition,
+    DatasetDefinitionError,
+    assign_split,
+    list_dataset_definitions,
+    load_dataset_definition,
+    split_unit_value,
+)
+from .manifest import (
+    MANIFEST_NAME,
+    MANIFEST_VERSION,
+    STATUS_COMPLETE,
+    STATUS_IN_PROGRESS,
+    Manifest,
+    ManifestError,
+    canonical_json,
+    check_json_schema,
+    config_hash,
+    manifest_schema,
+    next_shard_index,
+    recover_shards,
+)
+from .schemas import (
+    KIND_KEY,
+    REQUIRED_SWEEP_COLUMNS,
+    SWEEP_SCHEMA,
+    SWEEPS,
+    VERSION_KEY,
+    ShardKind,
+    schema_metadata,
+    shard_kind,
+)
+from .shards import (
+    DEFAULT_MAX_BYTES,
+    DEFAULT_MAX_ROWS,
+    DEFAULT_ROW_GROUP_SIZE,
+    ShardInfo,
+    ShardWriter,
+    conform_table,
+    sha256_file,
+    shard_name,
+)
+from .validate import CHECKS, ERROR, WARNING, Issue, ValidationReport, validate_dataset
+
+__all__ = [
+    # schemas
+    "KIND_KEY",
+    "VERSION_KEY",
+    "ShardKind",
+    "SWEEPS",
+    "SWEEP_SCHEMA",
+    "REQUIRED_SWEEP_COLUMNS",
+    "shard_kind",
+    "schema_metadata",
+    # shards
+    "ShardInfo",
+    "ShardWriter",
+    "shard_name",
+    "sha256_file",
+    "conform_table",
+    "DEFAULT_MAX_ROWS",
+    "DEFAULT_MAX_BYTES",
+    "DEFAULT_ROW_GROUP_SIZE",
+    # manifest
+    "MANIFEST_NAME",
+    "MANIFEST_VERSION",
+    "STATUS_IN_PROGRESS",
+    "STATUS_COMPLETE",
+    "ManifestError",
+    "Manifest",
+    "config_hash",
+    "canonical_json",
+    "manifest_schema",
+    "check_json_schema",
+    "recover_shards",
+    "next_shard_index",
+    # validate
+    "ERROR",
+    "WARNING",
+    "CHECKS",
+    "Issue",
+    "ValidationReport",
+    "validate_dataset",
+    # datasets
+    "DatasetDefinition",
+    "DatasetDefinitionError",
+    "load_dataset_definition",
+    "list_dataset_definitions",
+    "assign_split",
+    "split_unit_value",
+]

@@ -1,0 +1,108 @@
+"""Arrow schemas of every shard kind, declared once.
+
+Every Parquet shard carries its kind and schema version in the file's key-value metadata
+(``data_manifests.kind`` and ``data_manifests.schema_version``), so a reader can refuse a file it
+does not understand before touching a column.
+
+Frames and units: all geometry is in the canonical vehicle frame (x forward, y left, z up, origin
+at the bounding-box centre, largest half-extent 1). ``metres_per_unit`` converts it to metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pyarrow as pa
+
+__all__ = [
+    "KIND_KEY",
+    "VERSION_KEY",
+    "ShardKind",
+    "SWEEPS",
+    "SWEEP_SCHEMA",
+    "REQUIRED_SWEEP_COLUMNS",
+    "shard_kind",
+    "schema_metadata",
+]
+
+KIND_KEY = b"data_manifests.kind"
+VERSION_KEY = b"data_manifests.schema_version"
+
+_vec3 = pa.list_(pa.float32(), 3)
+
+
+@dataclass(frozen=True)
+class ShardKind:
+    """One kind of shard: its name, schema and version."""
+
+    name: str
+    """Short name stored in file metadata and manifests, e.g. ``"sweeps"``."""
+    schema: pa.Schema
+    """The Arrow schema every shard of this kind has, column order included."""
+    version: str
+    """Schema version; bumped whenever a column is added, removed or retyped."""
+
+    def with_metadata(self) -> pa.Schema:
+        """The schema with the kind and version stored in its metadata."""
+        return self.schema.with_metadata(schema_metadata(self))
+
+
+SWEEP_SCHEMA = pa.schema(
+    [
+        pa.field("instance_id", pa.string(), nullable=False),
+        pa.field("sweep_index", pa.int32(), nullable=False),
+        pa.field("lidar", pa.string(), nullable=False),
+        pa.field("lidar_config_hash", pa.string(), nullable=False),
+        # Pose of the sensor in the canonical frame (paper protocol, canonical units).
+        pa.field("azimuth_deg", pa.float32(), nullable=False),
+        pa.field("range", pa.float32(), nullable=False),
+        pa.field("height", pa.float32(), nullable=False),
+        pa.field("sensor_origin", _vec3, nullable=False),
+        pa.field("azimuth_phase_deg", pa.float32(), nullable=False),
+        # Per-point data, all lists of the same length num_points.
+        pa.field("num_points", pa.int32(), nullable=False),
+        pa.field("points", pa.list_(_vec3), nullable=False),
+        pa.field("ring", pa.list_(pa.int16()), nullable=False),
+        pa.field("column", pa.list_(pa.int32()), nullable=False),
+        pa.field("return_range", pa.list_(pa.float32()), nullable=False),
+        pa.field("incidence_deg", pa.list_(pa.float32()), nullable=False),
+        pa.field("intensity", pa.list_(pa.float32()), nullable=False),
+        # Provenance.
+        pa.field("split", pa.string(), nullable=False),
+        pa.field("source", pa.string(), nullable=False),
+        pa.field("mesh_sha256", pa.string(), nullable=True),
+        pa.field("metres_per_unit", pa.float32(), nullable=False),
+        pa.field("seed", pa.int64(), nullable=False),
+        pa.field("is_real", pa.bool_(), nullable=False),
+    ]
+)
+
+SWEEPS = ShardKind(name="sweeps", schema=SWEEP_SCHEMA, version="1.0")
+
+REQUIRED_SWEEP_COLUMNS = (
+    "instance_id",
+    "sweep_index",
+    "lidar",
+    "azimuth_deg",
+    "range",
+    "height",
+    "sensor_origin",
+    "points",
+    "ring",
+)
+"""Columns that consumers rely on by name; never renamed."""
+
+_KINDS = {SWEEPS.name: SWEEPS}
+
+
+def shard_kind(name: str) -> ShardKind:
+    """Look up a shard kind by name; raises ``KeyError`` listing the known kinds."""
+    try:
+        return _KINDS[name]
+    except KeyError:
+        raise KeyError(f"unknown shard kind {name!r}; known: {sorted(_KINDS)}") from None
+
+
+def schema_metadata(kind: ShardKind) -> dict[bytes, bytes]:
+    """File key-value metadata that marks a shard's kind and schema version."""
+    return {KIND_KEY: kind.name.encode(), VERSION_KEY: kind.version.encode()}

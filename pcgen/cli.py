@@ -1,0 +1,218 @@
+"""The ``pcgen`` command line: thin functions that build configs and call the library."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+app = typer.Typer(help="PCGen-style virtual LiDAR over normalised vehicle meshes.", no_args_is_help=True, add_completion=False)
+meshes_app = typer.Typer(help="Mesh sources: list and export.", no_args_is_help=True)
+app.add_typer(meshes_app, name="meshes")
+console = Console(stderr=True)
+
+
+def _fail(message: str, code: int = 2) -> None:
+    console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(code)
+
+
+def _axes(forward: Optional[str], up: Optional[str]):
+    from pcgen.meshes.normalize import AxisConvention
+
+    if forward is None and up is None:
+        return None
+    try:
+        return AxisConvention(forward=forward or "+x", up=up or "+z")
+    except ValueError as exc:
+        _fail(str(exc))
+
+
+MeshesOpt = Annotated[str, typer.Option("--meshes", help="ShapeNet root/synset folder, mesh folder, mesh file, or procedural:N[:SEED].")]
+ForwardOpt = Annotated[Optional[str], typer.Option(help="Source axis pointing to the vehicle front (+x -x +y -y +z -z); ShapeNet: -z.")]
+UpOpt = Annotated[Optional[str], typer.Option(help="Source axis pointing up; ShapeNet: +y.")]
+RealLengthOpt = Annotated[float, typer.Option(help="Real vehicle length in metres for metres-per-unit (procedural meshes use their own).")]
+
+
+@app.command()
+def render(
+    out: Annotated[Path, typer.Option("--out", help="Output folder for shards and manifest.json.")],
+    meshes: MeshesOpt = "procedural:24",
+    lidar: Annotated[str, typer.Option(help="Sensor: waymo, kitti, vdc, or a .toml/.json/.yaml file.")] = "waymo",
+    sweeps: Annotated[int, typer.Option(help="Sweeps per vehicle.")] = 6,
+    seed: Annotated[int, typer.Option(help="Global seed (per-vehicle randomness depends on seed and instance id only).")] = 0,
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 1,
+    no_noise: Annotated[bool, typer.Option("--no-noise", help="No range noise and no ray drop: exact geometry.")] = False,
+    range_min: Annotated[float, typer.Option(help="Closest sensor distance, canonical units.")] = 3.0,
+    range_max: Annotated[float, typer.Option(help="Farthest sensor distance, canonical units.")] = 15.0,
+    height_min: Annotated[float, typer.Option(help="Lowest sensor height above ground, canonical units.")] = 0.8,
+    height_max: Annotated[float, typer.Option(help="Highest sensor height above ground, canonical units.")] = 1.2,
+    backend: Annotated[str, typer.Option(help="Ray-casting back end: embreex or open3d.")] = "embreex",
+    no_cull: Annotated[bool, typer.Option("--no-cull", help="Cast the full sweep instead of only the beams that can reach the vehicle.")] = False,
+    dataset: Annotated[Optional[str], typer.Option(help="Dataset definition (name or .toml) assigning splits by instance id.")] = None,
+    forward: ForwardOpt = None,
+    up: UpOpt = None,
+    real_length: RealLengthOpt = 4.5,
+    max_rows: Annotated[int, typer.Option(help="Roll over to a new shard after this many sweeps.")] = 1200,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete the output folder first.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+) -> None:
+    """Render LiDAR sweeps of vehicles into Parquet shards (resumes an interrupted run)."""
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from pcgen.job import JobError, render_dataset
+    from pcgen.lidar import SensorConfigError, resolve_lidar
+    from pcgen.meshes.sources import MeshError, resolve_meshes
+    from pcgen.poses import PoseConfig
+    from pcgen.render import RenderConfig
+
+    try:
+        sensor = resolve_lidar(lidar)
+        poses = PoseConfig(sweeps=sweeps, range_min=range_min, range_max=range_max, height_min=height_min, height_max=height_max)
+        items = resolve_meshes(meshes, _axes(forward, up), real_length)
+    except (SensorConfigError, MeshError, ValueError) as exc:
+        _fail(str(exc))
+    if backend not in ("embreex", "open3d"):
+        _fail(f"--backend {backend!r}: choose embreex or open3d")
+    splits = None
+    if dataset is not None:
+        from data_manifests import assign_split, load_dataset_definition
+
+        try:
+            definition = load_dataset_definition(dataset)
+        except (ValueError, FileNotFoundError, KeyError) as exc:
+            _fail(str(exc))
+        splits = {it.instance_id: assign_split(it.instance_id, definition) for it in items}
+    config = RenderConfig(lidar=sensor, poses=poses, seed=seed, noise=not no_noise, backend=backend, cull=not no_cull)
+    columns = [TextColumn("[bold]render"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[iid]}"), TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, console=console, transient=False) as progress:
+        task = progress.add_task("render", total=len(items), iid="")
+
+        def on_progress(done: int, total: int, iid: str) -> None:
+            progress.update(task, completed=done, iid=iid)
+
+        try:
+            summary = render_dataset(
+                items, config, out, workers=workers, splits=splits, max_rows=max_rows, overwrite=overwrite, on_progress=on_progress
+            )
+        except JobError as exc:
+            _fail(str(exc))
+    if summary.already_complete:
+        console.print(f"{out}: already complete (same config); nothing to do")
+    table = Table(title=f"pcgen render -> {out}", show_header=False)
+    for key, value in [
+        ("lidar", sensor.name + (" (no noise)" if no_noise else "")),
+        ("instances", summary.instances),
+        ("resumed from earlier run", summary.resumed_instances),
+        ("sweeps", summary.sweeps),
+        ("points", summary.points),
+        ("failures", len(summary.failures)),
+        ("seconds", f"{summary.seconds:.2f}"),
+    ]:
+        table.add_row(key, str(value))
+    console.print(table)
+    for f in summary.failures[:20]:
+        console.print(f"[yellow]failed[/] {f['instance_id']}: {f['reason']}")
+
+
+@app.command()
+def validate(
+    out: Annotated[Path, typer.Argument(help="A folder written by pcgen render.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
+) -> None:
+    """Validate a sweep data set: schema, checksums, counts, keys, values, bounds, poses."""
+    from data_manifests import validate_dataset
+
+    report = validate_dataset(out)
+    if as_json:
+        typer.echo(json.dumps(report.to_dict(), indent=2))
+    else:
+        typer.echo(report.render_text())
+    raise typer.Exit(0 if report.ok else 1)
+
+
+@app.command()
+def lidars() -> None:
+    """List the LiDAR presets with their key numbers."""
+    from pcgen.lidar import list_presets
+
+    table = Table(title="LiDAR presets")
+    for col in ("name", "kind", "beams", "inclination (deg)", "columns", "az step (deg)", "max range (m)", "noise (m)", "FPA K", "description"):
+        table.add_column(col)
+    for p in list_presets():
+        table.add_row(
+            p.name, p.kind, str(p.beams), f"{max(p.inclinations_deg):+.1f} .. {min(p.inclinations_deg):+.1f}",
+            str(p.columns), f"{p.azimuth_step_deg:.3f}", f"{p.max_range_m:g}", f"{p.range_noise_m:g}", str(p.fpa_subrays), p.description,
+        )
+    Console().print(table)
+
+
+@app.command()
+def preview(
+    out: Annotated[Path, typer.Argument(help="A folder written by pcgen render.")],
+    png: Annotated[Path, typer.Option("--png", help="PNG to write.")] = Path("preview.png"),
+    instance: Annotated[Optional[str], typer.Option(help="Instance id (default: the first).")] = None,
+) -> None:
+    """Write a PNG of a vehicle's mesh with its sweeps coloured by sweep (top and side view)."""
+    from pcgen.preview import preview_dataset
+
+    try:
+        path = preview_dataset(out, png, instance)
+    except (KeyError, FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    console.print(f"wrote {path}")
+
+
+@meshes_app.command("list")
+def meshes_list(
+    source: Annotated[str, typer.Argument(help="ShapeNet folder, mesh folder, mesh file or procedural:N[:SEED].")],
+    forward: ForwardOpt = None,
+    up: UpOpt = None,
+) -> None:
+    """List the instances a mesh source resolves to."""
+    from pcgen.meshes.sources import MeshError, resolve_meshes
+
+    try:
+        items = resolve_meshes(source, _axes(forward, up))
+    except MeshError as exc:
+        _fail(str(exc))
+    for it in items:
+        typer.echo(f"{it.instance_id}\t{it.source}")
+
+
+@meshes_app.command("export")
+def meshes_export(
+    source: Annotated[str, typer.Argument(help="ShapeNet folder, mesh folder, mesh file or procedural:N[:SEED].")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for one normalised mesh per instance.")],
+    fmt: Annotated[str, typer.Option("--format", help="ply, obj, stl or off.")] = "ply",
+    forward: ForwardOpt = None,
+    up: UpOpt = None,
+    real_length: RealLengthOpt = 4.5,
+) -> None:
+    """Write each instance normalised to the canonical frame, named by its instance id."""
+    from pcgen.meshes.export import export_meshes
+    from pcgen.meshes.sources import MeshError, resolve_meshes
+
+    try:
+        items = resolve_meshes(source, _axes(forward, up), real_length)
+    except MeshError as exc:
+        _fail(str(exc))
+    written, failures = export_meshes(items, out, fmt)
+    console.print(f"wrote {len(written)} meshes to {out}")
+    for f in failures:
+        console.print(f"[yellow]failed[/] {f['instance_id']}: {f['reason']}")
+    if failures and not written:
+        raise typer.Exit(1)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,176 @@
+"""Where meshes come from: one ``--meshes`` argument resolved into a list of loadable instances.
+
+Accepted: a ShapeNetCore.v2 root or synset folder (``<synset>/<model>/models/model_normalized.obj``),
+a folder of mesh files (searched recursively), a single mesh file, or ``procedural:N[:SEED]``
+(the built-in vehicles).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pcgen.meshes.normalize import CANONICAL_AXES, SHAPENET_AXES, AxisConvention, NormalizedMesh, normalize_mesh
+
+__all__ = [
+    "MESH_SUFFIXES",
+    "MeshError",
+    "MeshItem",
+    "LoadedMesh",
+    "resolve_meshes",
+    "load_mesh",
+    "read_mesh_file",
+]
+
+log = logging.getLogger(__name__)
+
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
+_PROCEDURAL = re.compile(r"^procedural:(\d+)(?::(\d+))?$")
+_SHAPENET_FILE = Path("models") / "model_normalized.obj"
+
+
+class MeshError(ValueError):
+    """A mesh cannot be used; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class MeshItem:
+    """One vehicle to load: enough to find and normalise its mesh, nothing loaded yet."""
+
+    instance_id: str
+    """Stable key of the vehicle in every shard."""
+    source: str
+    """A file path, or ``procedural:<index>:<seed>``."""
+    axes: AxisConvention
+    """Axis convention of the source file."""
+    real_length_m: float
+    """Real vehicle length used for ``metres_per_unit`` (procedural: the generated length)."""
+
+
+@dataclass(frozen=True)
+class LoadedMesh:
+    """A normalised mesh ready to render, with its provenance."""
+
+    item: MeshItem
+    mesh: NormalizedMesh
+    sha256: str
+    """sha256 of the source file's bytes (procedural: of the generated vertex and face arrays)."""
+
+
+def resolve_meshes(
+    spec: str, axes: AxisConvention | None = None, real_length_m: float = 4.5
+) -> list[MeshItem]:
+    """Resolve a ``--meshes`` argument into items sorted by instance id.
+
+    ``axes`` overrides the default convention (ShapeNet folders: forward -z, up +y; anything else:
+    forward +x, up +z).
+    """
+    m = _PROCEDURAL.match(spec)
+    if m:
+        from pcgen.meshes.procedural import procedural_instance_id
+
+        n, seed = int(m.group(1)), int(m.group(2) or 0)
+        if n < 1:
+            raise MeshError(f"--meshes {spec!r}: need at least one procedural vehicle")
+        return [
+            MeshItem(procedural_instance_id(i, seed), f"procedural:{i}:{seed}", CANONICAL_AXES, 0.0)
+            for i in range(n)
+        ]
+    if spec.startswith("procedural"):
+        raise MeshError(f"--meshes {spec!r}: expected procedural:N or procedural:N:SEED, e.g. procedural:24")
+    path = Path(spec)
+    if not path.exists():
+        raise MeshError(f"--meshes {spec!r}: no such file or folder")
+    if path.is_file():
+        if path.suffix.lower() not in MESH_SUFFIXES:
+            raise MeshError(f"{path}: unsupported mesh type {path.suffix!r}; supported: {' '.join(MESH_SUFFIXES)}")
+        return [MeshItem(path.stem, str(path), axes or CANONICAL_AXES, real_length_m)]
+    shapenet = _shapenet_models(path)
+    if shapenet:
+        ids = [model.name for model in shapenet]
+        dupes = sorted({i for i in ids if ids.count(i) > 1})
+        if dupes:
+            raise MeshError(f"{path}: model ids occur in several synsets: {dupes[:5]}; pass one synset folder")
+        items = [MeshItem(model.name, str(model / _SHAPENET_FILE), axes or SHAPENET_AXES, real_length_m) for model in shapenet]
+    else:
+        files = sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+        if not files:
+            raise MeshError(f"{path}: no mesh files ({' '.join(MESH_SUFFIXES)}) and no ShapeNet models found")
+        items = [
+            MeshItem(str(f.relative_to(path).with_suffix("")).replace("/", "__"), str(f), axes or CANONICAL_AXES, real_length_m)
+            for f in files
+        ]
+    return sorted(items, key=lambda it: it.instance_id)
+
+
+def _shapenet_models(path: Path) -> list[Path]:
+    """Model folders under a synset folder or a ShapeNetCore.v2 root (sorted)."""
+    direct = sorted(p.parent.parent for p in path.glob(f"*/{_SHAPENET_FILE.as_posix()}"))
+    if direct:
+        return direct
+    return sorted(p.parent.parent for p in path.glob(f"*/*/{_SHAPENET_FILE.as_posix()}"))
+
+
+def read_mesh_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3) vertices and (F, 3) faces of any trimesh-readable file, all parts concatenated.
+
+    Raises :class:`MeshError` naming the file for unreadable, empty or non-finite meshes.
+    """
+    import trimesh
+
+    path = Path(path)
+    try:
+        loaded = trimesh.load(path, force="mesh", process=False, skip_materials=True)
+    except Exception as exc:  # trimesh raises many types for bad files
+        raise MeshError(f"{path}: cannot read mesh: {type(exc).__name__}: {exc}") from exc
+    if isinstance(loaded, trimesh.Scene):  # an empty scene stays a scene
+        raise MeshError(f"{path}: mesh is empty (no geometry)")
+    vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
+    faces = np.asarray(getattr(loaded, "faces", np.empty((0, 3))), dtype=np.int64)
+    return check_arrays(vertices, faces, str(path))
+
+
+def check_arrays(vertices: np.ndarray, faces: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Validate raw arrays; raises :class:`MeshError` naming ``name``."""
+    if vertices.size == 0:
+        raise MeshError(f"{name}: mesh is empty (no vertices)")
+    if faces.size == 0 or faces.ndim != 2 or faces.shape[1] != 3:
+        raise MeshError(f"{name}: mesh has no triangle faces")
+    bad = ~np.isfinite(vertices).all(axis=1)
+    if bad.any():
+        raise MeshError(f"{name}: {int(bad.sum())} of {len(vertices)} vertices are not finite (NaN or inf)")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise MeshError(f"{name}: face indices out of range [0, {len(vertices)})")
+    used = vertices[np.unique(faces)]
+    if not np.max(used.max(axis=0) - used.min(axis=0)) > 0:
+        raise MeshError(f"{name}: mesh has zero extent")
+    return vertices, faces
+
+
+def load_mesh(item: MeshItem) -> LoadedMesh:
+    """Load and normalise one item; raises :class:`MeshError` on any problem."""
+    if item.source.startswith("procedural:"):
+        from pcgen.meshes.procedural import build_vehicle_mesh, sample_vehicle_params
+
+        _, index, seed = item.source.split(":")
+        params = sample_vehicle_params(int(index), int(seed))
+        mesh = build_vehicle_mesh(params)
+        vertices, faces = check_arrays(np.asarray(mesh.vertices), np.asarray(mesh.faces), item.source)
+        digest = hashlib.sha256(
+            np.ascontiguousarray(vertices, "<f8").tobytes() + np.ascontiguousarray(faces, "<i8").tobytes()
+        ).hexdigest()
+        real_length = params.length
+    else:
+        vertices, faces = read_mesh_file(item.source)
+        digest = hashlib.sha256(Path(item.source).read_bytes()).hexdigest()
+        real_length = item.real_length_m
+    try:
+        normalized = normalize_mesh(vertices, faces, item.axes, real_length)
+    except ValueError as exc:
+        raise MeshError(f"{item.source}: {exc}") from exc
+    return LoadedMesh(item=item, mesh=normalized, sha256=digest)

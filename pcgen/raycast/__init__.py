@@ -1,0 +1,13 @@
+"""Ray casting back ends (Embree via embreex or open3d) and a numpy reference."""
+
+from pcgen.raycast.casters import (
+    BACKENDS,
+    EmbreexCaster,
+    Hits,
+    Open3dCaster,
+    RayCaster,
+    ReferenceCaster,
+    make_caster,
+)
+
+__all__ = ["BACKENDS", "EmbreexCaster", "Hits", "Open3dCaster", "RayCaster", "ReferenceCaster", "make_caster"]

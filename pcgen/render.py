@@ -1,0 +1,141 @@
+"""Rendering one vehicle into its sweeps: mesh -> poses -> scans -> one Arrow table of rows.
+
+The batch job over many vehicles (workers, shards, manifest, resume) is in :mod:`pcgen.job`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pyarrow as pa
+
+from data_manifests import SWEEPS
+from pcgen.lidar import LidarConfig
+from pcgen.meshes.sources import LoadedMesh
+from pcgen.poses import PoseConfig, SensorPose, sample_poses
+from pcgen.raycast import make_caster
+from pcgen.scan import SweepPoints, scan_sweep
+from pcgen.seeding import instance_rng
+
+__all__ = ["RenderConfig", "RenderedSweep", "render_mesh", "sweeps_to_table"]
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Everything that decides the content of a sweep data set."""
+
+    lidar: LidarConfig
+    """The sensor (noise and drop included unless ``noise`` is false)."""
+    poses: PoseConfig = field(default_factory=PoseConfig)
+    """The pose protocol."""
+    seed: int = 0
+    """Global seed; each instance's randomness comes from (seed, instance id) alone."""
+    noise: bool = True
+    """False: no range noise and no ray drop (exact geometry)."""
+    backend: str = "embreex"
+    """Ray-casting back end: ``embreex`` or ``open3d`` (both Embree)."""
+    cull: bool = True
+    """Cast only the beams that can reach the vehicle's bounding box (same output, faster)."""
+
+    @property
+    def effective_lidar(self) -> LidarConfig:
+        return self.lidar if self.noise else self.lidar.without_noise()
+
+    def to_dict(self) -> dict:
+        """JSON-ready resolved config, saved in the manifest (its hash guards resume)."""
+        return {
+            "lidar": self.effective_lidar.to_dict(),
+            "lidar_config_hash": self.effective_lidar.config_hash(),
+            "poses": dataclasses.asdict(self.poses),
+            "seed": self.seed,
+            "noise": self.noise,
+            "backend": self.backend,
+            "cull": self.cull,
+        }
+
+
+@dataclass(frozen=True)
+class RenderedSweep:
+    """One sweep of one vehicle with its pose."""
+
+    sweep_index: int
+    pose: SensorPose
+    phase_deg: float
+    """Azimuth of the sensor's column 0, degrees in [0, 360)."""
+    scan: SweepPoints
+
+
+def render_mesh(loaded: LoadedMesh, config: RenderConfig) -> list[RenderedSweep]:
+    """All sweeps of one normalised vehicle; deterministic in (config, instance id)."""
+    mesh = loaded.mesh
+    iid = loaded.item.instance_id
+    lidar = config.effective_lidar
+    caster = make_caster(mesh.vertices, mesh.faces, config.backend)
+    bounds = mesh.bounds if config.cull else None
+    poses = sample_poses(config.poses, config.seed, iid, mesh.ground_z)
+    phases = instance_rng(config.seed, iid, "phase").uniform(0.0, 360.0, len(poses))
+    sweeps = []
+    for k, (pose, phase) in enumerate(zip(poses, phases)):
+        noise_rng = instance_rng(config.seed, iid, f"noise/{k}") if config.noise else None
+        scan = scan_sweep(caster, lidar, pose.origin, float(phase), mesh.metres_per_unit, noise_rng, bounds)
+        sweeps.append(RenderedSweep(k, pose, float(phase), scan))
+    return sweeps
+
+
+def _list_column(values: np.ndarray, offsets: np.ndarray) -> pa.Array:
+    return pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), pa.array(values))
+
+
+def sweeps_to_table(
+    loaded: LoadedMesh, sweeps: list[RenderedSweep], config: RenderConfig, split: str
+) -> pa.Table:
+    """One row per sweep in the declared sweep schema."""
+    n = len(sweeps)
+    counts = np.array([len(s.scan) for s in sweeps], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(s.scan, name) for s in sweeps]) if n else np.empty(0)
+
+    pts = np.concatenate([s.scan.points for s in sweeps]).astype(np.float32).reshape(-1)
+    points = pa.ListArray.from_arrays(
+        pa.array(offsets, pa.int32()), pa.FixedSizeListArray.from_arrays(pa.array(pts), 3)
+    )
+    origins = np.stack([s.pose.origin for s in sweeps]).astype(np.float32).reshape(-1)
+    lidar = config.effective_lidar
+    iid = loaded.item.instance_id
+    columns = {
+        "instance_id": pa.array([iid] * n, pa.string()),
+        "sweep_index": pa.array([s.sweep_index for s in sweeps], pa.int32()),
+        "lidar": pa.array([lidar.name] * n, pa.string()),
+        "lidar_config_hash": pa.array([lidar.config_hash()] * n, pa.string()),
+        "azimuth_deg": pa.array([s.pose.azimuth_deg for s in sweeps], pa.float32()),
+        "range": pa.array([s.pose.range for s in sweeps], pa.float32()),
+        "height": pa.array([s.pose.height for s in sweeps], pa.float32()),
+        "sensor_origin": pa.FixedSizeListArray.from_arrays(pa.array(origins), 3),
+        "azimuth_phase_deg": pa.array([s.phase_deg for s in sweeps], pa.float32()),
+        "num_points": pa.array(counts, pa.int32()),
+        "points": points,
+        "ring": _list_column(cat("ring").astype(np.int16), offsets),
+        "column": _list_column(cat("column").astype(np.int32), offsets),
+        "return_range": _list_column(cat("return_range").astype(np.float32), offsets),
+        "incidence_deg": _list_column(cat("incidence_deg").astype(np.float32), offsets),
+        "intensity": _list_column(cat("intensity").astype(np.float32), offsets),
+        "split": pa.array([split] * n, pa.string()),
+        "source": pa.array([loaded.item.source] * n, pa.string()),
+        "mesh_sha256": pa.array([loaded.sha256] * n, pa.string()),
+        "metres_per_unit": pa.array([loaded.mesh.metres_per_unit] * n, pa.float32()),
+        "seed": pa.array([config.seed] * n, pa.int64()),
+        "is_real": pa.array([False] * n, pa.bool_()),
+    }
+    return pa.Table.from_pydict(columns, schema=SWEEPS.schema)
+
+
+def timed_render(loaded: LoadedMesh, config: RenderConfig, split: str) -> tuple[pa.Table, float]:
+    """``sweeps_to_table(render_mesh(...))`` and the seconds it took."""
+    start = time.perf_counter()
+    table = sweeps_to_table(loaded, render_mesh(loaded, config), config, split)
+    return table, time.perf_counter() - start

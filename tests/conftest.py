@@ -1,0 +1,78 @@
+"""Shared test helpers: valid sweep tables built in code."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from data_manifests.schemas import SWEEP_SCHEMA
+
+
+def _list(offsets: np.ndarray, values: pa.Array) -> pa.ListArray:
+    return pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), values)
+
+
+def make_sweep_table(instance_ids, sweeps: int = 6, points: int = 50, seed: int = 0) -> pa.Table:
+    """A valid SWEEP_SCHEMA table: ``sweeps`` rows per instance, ``points`` points per sweep.
+
+    Every instance is scanned from one side (azimuth all in [0, 180] or all in [-180, 0]), range in
+    [3, 15], height in [0.8, 1.2], ``sensor_origin = (r cos az, r sin az, height)``, points in
+    [-1, 1]^3. Rows are ordered by instance, then sweep index. Deterministic in its arguments.
+    """
+    rng = np.random.default_rng(seed)
+    ids = [str(i) for i in instance_ids]
+    n_rows = len(ids) * sweeps
+    inst = np.repeat(np.array(ids, dtype=object), sweeps)
+    sweep_index = np.tile(np.arange(sweeps, dtype=np.int32), len(ids))
+    side = np.repeat(rng.choice([1.0, -1.0], size=len(ids)), sweeps)
+    azimuth = (side * rng.uniform(1.0, 179.0, n_rows)).astype(np.float32)
+    rng_ = rng.uniform(3.0, 15.0, n_rows).astype(np.float32)
+    height = rng.uniform(0.8, 1.2, n_rows).astype(np.float32)
+    az = np.deg2rad(azimuth.astype(np.float64))
+    origin = np.stack(
+        [rng_.astype(np.float64) * np.cos(az), rng_.astype(np.float64) * np.sin(az), height.astype(np.float64)],
+        axis=1,
+    ).astype(np.float32)
+
+    total = n_rows * points
+    offsets = np.arange(n_rows + 1, dtype=np.int64) * points
+    pts = rng.uniform(-1.0, 1.0, (total, 3)).astype(np.float32)
+    row_of_point = np.repeat(np.arange(n_rows), points)
+    ret = np.linalg.norm(pts - origin[row_of_point], axis=1).astype(np.float32)
+
+    vec3 = pa.list_(pa.float32(), 3)
+    mesh_sha = [hashlib.sha256(i.encode()).hexdigest() for i in inst]
+    columns = {
+        "instance_id": pa.array(inst.tolist(), pa.string()),
+        "sweep_index": pa.array(sweep_index, pa.int32()),
+        "lidar": pa.array(["waymo"] * n_rows, pa.string()),
+        "lidar_config_hash": pa.array(["0" * 64] * n_rows, pa.string()),
+        "azimuth_deg": pa.array(azimuth, pa.float32()),
+        "range": pa.array(rng_, pa.float32()),
+        "height": pa.array(height, pa.float32()),
+        "sensor_origin": pa.FixedSizeListArray.from_arrays(pa.array(origin.ravel(), pa.float32()), type=vec3),
+        "azimuth_phase_deg": pa.array(rng.uniform(0, 360, n_rows).astype(np.float32), pa.float32()),
+        "num_points": pa.array(np.full(n_rows, points, np.int32), pa.int32()),
+        "points": _list(offsets, pa.FixedSizeListArray.from_arrays(pa.array(pts.ravel(), pa.float32()), type=vec3)),
+        "ring": _list(offsets, pa.array(rng.integers(0, 64, total).astype(np.int16), pa.int16())),
+        "column": _list(offsets, pa.array(rng.integers(0, 2650, total).astype(np.int32), pa.int32())),
+        "return_range": _list(offsets, pa.array(ret, pa.float32())),
+        "incidence_deg": _list(offsets, pa.array(rng.uniform(0, 90, total).astype(np.float32), pa.float32())),
+        "intensity": _list(offsets, pa.array(rng.uniform(0, 1, total).astype(np.float32), pa.float32())),
+        "split": pa.array(["train"] * n_rows, pa.string()),
+        "source": pa.array([f"procedural:{i}" for i in inst], pa.string()),
+        "mesh_sha256": pa.array(mesh_sha, pa.string()),
+        "metres_per_unit": pa.array(np.full(n_rows, 2.25, np.float32), pa.float32()),
+        "seed": pa.array(np.full(n_rows, seed, np.int64), pa.int64()),
+        "is_real": pa.array(np.zeros(n_rows, bool), pa.bool_()),
+    }
+    return pa.Table.from_arrays([columns[f.name] for f in SWEEP_SCHEMA], schema=SWEEP_SCHEMA)
+
+
+@pytest.fixture
+def sweep_table():
+    """The :func:`make_sweep_table` factory, as a fixture."""
+    return make_sweep_table
