@@ -248,7 +248,10 @@ class Manifest:
     def __post_init__(self) -> None:
         self.shards = [s if isinstance(s, ShardInfo) else ShardInfo.from_dict(s) for s in self.shards]
         if not self.config_hash:
-            self.config_hash = config_hash(self.config)
+            try:
+                self.config_hash = config_hash(self.config)
+            except (TypeError, ValueError) as exc:
+                raise ManifestError(f"config is not canonical JSON: {exc}", field="config") from None
 
     @classmethod
     def for_kind(cls, kind: ShardKind, **kwargs: Any) -> Manifest:

@@ -560,7 +560,7 @@ def _finish_instances(
     c: _Collector,
 ) -> None:
     exp = manifest.expectations
-    c.ran("rows.duplicate", "rows.unknown_instance")
+    c.ran("rows.duplicate", "rows.unknown_instance", "rows.failed_instance")
     for iid, a in acc.items():
         if iid not in sources:
             c.error("rows.unknown_instance", None, f"instance {iid!r} has rows but is not listed in sources")
@@ -591,11 +591,11 @@ def _finish_instances(
                     f"instance {iid!r}: azimuths span [{a.az_min:.4g}, {a.az_max:.4g}] deg, "
                     "not all in [0, 180] nor all in [-180, 0]",
                 )
-    if manifest.status != STATUS_COMPLETE:
-        return  # completeness is only promised by a complete run
     c.ran("rows.sweeps")
     n_exp = exp.get("sweeps_per_instance")
-    for iid in sources:
+    # A complete run promises every source; an interrupted one only the instances it wrote.
+    expected = list(sources) if manifest.status == STATUS_COMPLETE else [i for i in sources if i in acc]
+    for iid in expected:
         if iid in failed or iid in unchecked:
             continue
         a = acc.get(iid)

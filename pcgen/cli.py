@@ -19,7 +19,7 @@ console = Console(stderr=True)
 
 
 def _fail(message: str, code: int = 2) -> None:
-    console.print(f"[bold red]error:[/] {message}")
+    typer.echo(f"error: {message}", err=True)  # plain text: never wrapped, easy to grep
     raise typer.Exit(code)
 
 
