@@ -4,37 +4,37 @@
 :class:`Issue` objects, each tagged with the name of the check that found it. Check names are
 stable strings (tests and renderers key on them):
 
-========================  ================================================================
-``manifest.present``      ``manifest.json`` exists
-``manifest.parse``        it is JSON and follows the declared schema
-``manifest.status``       ``status == "complete"`` (an interrupted run is an error)
-``manifest.kind``         the kind is known to :mod:`data_manifests.schemas`
+===========================  ========================================================================
+``manifest.present``         ``manifest.json`` exists
+``manifest.parse``           it is JSON and follows the declared schema
+``manifest.status``          ``status == "complete"`` (an interrupted run is an error)
+``manifest.kind``            the kind is known to :mod:`data_manifests.schemas`
 ``manifest.schema_version``  the manifest's schema version is the kind's current one
-``manifest.sources``      instance ids in ``sources`` are unique
-``manifest.totals``       ``totals`` agree with the rows (warning)
-``shard.path``            a listed path is a plain relative name inside the directory
-``shard.exists``          a listed shard file exists
-``shard.size``            its size matches the manifest
-``shard.sha256``          its sha256 matches the manifest
-``shard.readable``        it is a readable Parquet file
-``shard.metadata``        file metadata kind / schema version match manifest and schemas
-``shard.schema``          the Arrow schema equals the declared one
-``shard.rows``            the row count matches the manifest
-``shard.keys``            the distinct instance ids match the manifest
-``shard.unlisted``        ``.parquet`` / ``.tmp`` files present but not listed (warning)
-``rows.duplicate``        no duplicate ``(instance_id, sweep_index)``
-``rows.sweeps``           each expected instance has sweeps ``0..n-1`` exactly
-``rows.unknown_instance`` every instance in the rows is listed in ``sources``
-``rows.failed_instance``  an instance listed in ``failures`` has rows (warning)
-``rows.provenance``       split / source / mesh / scale columns agree with ``sources``
-``rows.finite``           points, sensor_origin, azimuth, range, height, return_range finite
-``rows.list_length``      every per-point list has ``num_points`` entries
-``rows.points_bound``     points lie inside ``[-b, b]^3``
-``rows.pose_range``       ``range`` inside ``expectations["range"]``
-``rows.pose_height``      ``height`` inside ``expectations["height"]``
-``rows.one_side``         all sweeps of an instance on one side (azimuth in [0, 180] or [-180, 0])
-``rows.sensor_origin``    ``sensor_origin[:2] == range * (cos az, sin az)``
-========================  ================================================================
+``manifest.sources``         instance ids in ``sources`` are unique
+``manifest.totals``          ``totals`` agree with the rows (warning)
+``shard.path``               a listed path is a plain relative name inside the directory
+``shard.exists``             a listed shard file exists
+``shard.size``               its size matches the manifest
+``shard.sha256``             its sha256 matches the manifest
+``shard.readable``           it is a readable Parquet file
+``shard.metadata``           file metadata kind / schema version match manifest and schemas
+``shard.schema``             the Arrow schema equals the declared one
+``shard.rows``               the row count matches the manifest
+``shard.keys``               the distinct instance ids match the manifest
+``shard.unlisted``           ``.parquet`` / ``.tmp`` files present but not listed (warning)
+``rows.duplicate``           no duplicate ``(instance_id, sweep_index)``
+``rows.sweeps``              each expected instance has sweeps ``0..n-1`` exactly
+``rows.unknown_instance``    every instance in the rows is listed in ``sources``
+``rows.failed_instance``     an instance listed in ``failures`` has rows (warning)
+``rows.provenance``          split / source / mesh / scale columns agree with ``sources``
+``rows.finite``              points, sensor_origin, azimuth, range, height, return_range finite
+``rows.list_length``         every per-point list has ``num_points`` entries
+``rows.points_bound``        points lie inside ``[-b, b]^3``
+``rows.pose_range``          ``range`` inside ``expectations["range"]``
+``rows.pose_height``         ``height`` inside ``expectations["height"]``
+``rows.one_side``            all sweeps of an instance on one side (azimuth in [0, 180] or [-180, 0])
+``rows.sensor_origin``       ``sensor_origin[:2] == range * (cos az, sin az)``
+===========================  ========================================================================
 
 Shards are read column by column with pyarrow and checked with vectorised numpy, one shard in
 memory at a time; only per-instance sweep indices and azimuth extremes are kept across shards.
@@ -46,7 +46,6 @@ import json
 import logging
 import os
 from collections import Counter
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -291,9 +290,9 @@ def _list_offsets_values(arr: pa.Array) -> tuple[np.ndarray, pa.Array]:
     return offsets, arr.values
 
 
-def _vec3(arr: pa.Array) -> np.ndarray:
-    """A fixed_size_list<float, 3> array as float64 ``(n, 3)``."""
-    return _floats(arr.flatten()).reshape(-1, 3)
+def _vec3(arr: pa.Array, dtype: type = np.float64) -> np.ndarray:
+    """A fixed_size_list<float, 3> array as ``(n, 3)`` numpy of ``dtype`` (nulls as NaN)."""
+    return np.asarray(arr.flatten().to_numpy(zero_copy_only=False), dtype=dtype).reshape(-1, 3)
 
 
 def _segment_sum(flags: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -451,19 +450,18 @@ def _check_shard_rows(
                     f"{ctx.label(i)}: {name} has {int(lengths[i])} entries, num_points is {int(num_points[i])}",
                 )
         if name == "points":
-            coords = _vec3(values)  # (total_points, 3)
+            coords = _vec3(values, np.float32)  # (total_points, 3), kept float32 to bound memory
             bad_vals = _segment_sum((~np.isfinite(coords)).sum(axis=1), offsets)
             for i in np.flatnonzero(bad_vals):
                 c.error("rows.finite", rel, f"{ctx.label(i)}: points has {int(bad_vals[i])} non-finite value(s)")
             if bound is not None:
                 c.ran("rows.points_bound")
                 b = float(bound)
-                absc = np.where(np.isfinite(coords), np.abs(coords), 0.0)
-                outside = (absc > b).any(axis=1)
+                outside = (np.abs(coords) > b).any(axis=1)  # NaN compares False: reported as non-finite
                 n_out = _segment_sum(outside, offsets)
                 for i in np.flatnonzero(n_out):
                     seg = coords[offsets[i] : offsets[i + 1]]
-                    seg_abs = absc[offsets[i] : offsets[i + 1]]
+                    seg_abs = np.where(np.isfinite(seg), np.abs(seg), 0.0)
                     j, axis = np.unravel_index(int(np.argmax(seg_abs)), seg_abs.shape)
                     c.error(
                         "rows.points_bound",

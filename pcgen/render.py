@@ -17,7 +17,7 @@ from pcgen.lidar import LidarConfig
 from pcgen.meshes.sources import LoadedMesh
 from pcgen.poses import PoseConfig, SensorPose, sample_poses
 from pcgen.raycast import make_caster
-from pcgen.scan import SweepPoints, scan_sweep
+from pcgen.scan import SweepPoints, scan_sweeps
 from pcgen.seeding import instance_rng
 
 __all__ = ["RenderConfig", "RenderedSweep", "render_mesh", "sweeps_to_table"]
@@ -77,12 +77,11 @@ def render_mesh(loaded: LoadedMesh, config: RenderConfig) -> list[RenderedSweep]
     bounds = mesh.bounds if config.cull else None
     poses = sample_poses(config.poses, config.seed, iid, mesh.ground_z)
     phases = instance_rng(config.seed, iid, "phase").uniform(0.0, 360.0, len(poses))
-    sweeps = []
-    for k, (pose, phase) in enumerate(zip(poses, phases)):
-        noise_rng = instance_rng(config.seed, iid, f"noise/{k}") if config.noise else None
-        scan = scan_sweep(caster, lidar, pose.origin, float(phase), mesh.metres_per_unit, noise_rng, bounds)
-        sweeps.append(RenderedSweep(k, pose, float(phase), scan))
-    return sweeps
+    rngs = [instance_rng(config.seed, iid, f"noise/{k}") if config.noise else None for k in range(len(poses))]
+    scans = scan_sweeps(
+        caster, lidar, [p.origin for p in poses], [float(x) for x in phases], mesh.metres_per_unit, rngs, bounds
+    )
+    return [RenderedSweep(k, pose, float(phase), scan) for k, (pose, phase, scan) in enumerate(zip(poses, phases, scans))]
 
 
 def _list_column(values: np.ndarray, offsets: np.ndarray) -> pa.Array:

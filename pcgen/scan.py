@@ -14,7 +14,7 @@ from pcgen.beams import beam_directions, subray_offsets, visible_window
 from pcgen.lidar import LidarConfig
 from pcgen.raycast import RayCaster
 
-__all__ = ["SweepPoints", "scan_sweep", "first_peak_average", "INTENSITY_REF_RANGE_M"]
+__all__ = ["SweepPoints", "scan_sweep", "scan_sweeps", "first_peak_average", "INTENSITY_REF_RANGE_M"]
 
 INTENSITY_REF_RANGE_M = 30.0
 """Range at which the intensity proxy of a head-on return falls to one half."""
@@ -94,56 +94,90 @@ def scan_sweep(
     (None: exact geometry). Random numbers are drawn per return in (ring, column) order, so culled
     and full sweeps stay identical with noise on.
     """
-    origin = np.asarray(origin, dtype=np.float64)
-    if bounds is None:
-        rings, columns = np.arange(lidar.beams), np.arange(lidar.columns)
-    else:
-        rings, columns = visible_window(lidar, origin, phase_deg, bounds)
+    return scan_sweeps(caster, lidar, [origin], [phase_deg], metres_per_unit, [rng], bounds)[0]
+
+
+def scan_sweeps(
+    caster: RayCaster,
+    lidar: LidarConfig,
+    origins: list[np.ndarray],
+    phases_deg: list[float],
+    metres_per_unit: float,
+    rngs: list[np.random.Generator | None],
+    bounds: np.ndarray | None = None,
+) -> list[SweepPoints]:
+    """Several sweeps of one mesh with a single call to the caster (see :func:`scan_sweep`)."""
     k = lidar.fpa_subrays
-    d = beam_directions(lidar, phase_deg, rings, columns)
-    m = len(d)
-    if m == 0:
-        return _empty(0)
+    half_div = 0.5e-3 * lidar.beam_divergence_mrad
+    plans, ray_o, ray_d = [], [], []
+    for origin, phase in zip(origins, phases_deg):
+        origin = np.asarray(origin, dtype=np.float64)
+        if bounds is None:
+            rings, columns = np.arange(lidar.beams), np.arange(lidar.columns)
+        else:
+            rings, columns = visible_window(lidar, origin, phase, bounds)
+        d = beam_directions(lidar, phase, rings, columns)
+        sub = d[:, None, :] if k == 1 else _subray_directions(d, k, half_div)
+        plans.append((origin, rings, columns, d, sub))
+        ray_d.append(sub.reshape(-1, 3))
+        ray_o.append(np.broadcast_to(origin, (len(d) * k, 3)))
+    hits = caster.cast(np.concatenate(ray_o), np.concatenate(ray_d))
+    out, start = [], 0
+    for (origin, rings, columns, d, sub), rng in zip(plans, rngs):
+        m = len(d)
+        t = hits.t[start : start + m * k].reshape(m, k)
+        normals = hits.normal[start : start + m * k].reshape(m, k, 3)
+        start += m * k
+        out.append(_finish(lidar, origin, rings, columns, d, sub, t, normals, metres_per_unit, rng))
+    return out
+
+
+def _finish(
+    lidar: LidarConfig,
+    origin: np.ndarray,
+    rings: np.ndarray,
+    columns: np.ndarray,
+    d: np.ndarray,
+    sub: np.ndarray,
+    t: np.ndarray,
+    normals: np.ndarray,
+    metres_per_unit: float,
+    rng: np.random.Generator | None,
+) -> SweepPoints:
+    """Hits of one sweep's M beams (t (M, K), normals (M, K, 3)) -> its returns."""
+    m, k = t.shape
     if k == 1:
-        hits = caster.cast(np.broadcast_to(origin, d.shape), d)
-        hit = hits.hit
-        t = hits.t[hit]
-        points = origin[None] + d[hit] * t[:, None]
-        normal = hits.normal[hit]
+        hit = np.isfinite(t[:, 0])
+        rng_units = t[hit, 0]
+        points = origin[None] + d[hit] * rng_units[:, None]
+        normal = normals[hit, 0]
     else:
-        sub = _subray_directions(d, k, 0.5e-3 * lidar.beam_divergence_mrad)
-        flat = sub.reshape(-1, 3)
-        hits = caster.cast(np.broadcast_to(origin, flat.shape), flat)
-        hit, points, normal = first_peak_average(
-            origin, sub, hits.t.reshape(m, k), hits.normal.reshape(m, k, 3), lidar.fpa_gap_m / metres_per_unit
-        )
+        hit, points, normal = first_peak_average(origin, sub, t, normals, lidar.fpa_gap_m / metres_per_unit)
         points, normal = points[hit], normal[hit]
-    beam_dir = d[hit]
+        rng_units = np.sqrt(np.einsum("ij,ij->i", points - origin[None], points - origin[None]))
     idx = np.flatnonzero(hit)
+    beam_dir = d[idx]
     ring = rings[idx // len(columns)]
     column = columns[idx % len(columns)]
 
-    offset = points - origin[None]
-    rng_units = np.linalg.norm(offset, axis=1)
     keep = rng_units * metres_per_unit <= lidar.max_range_m
-    beam_dir, points, normal, ring, column, rng_units = (
-        a[keep] for a in (beam_dir, points, normal, ring, column, rng_units)
-    )
-    cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", beam_dir, normal)), 0.0, 1.0)
-    incidence = np.rad2deg(np.arccos(cos_inc))
+    if not keep.all():
+        beam_dir, points, normal, ring, column, rng_units = (
+            a[keep] for a in (beam_dir, points, normal, ring, column, rng_units)
+        )
+    cos_inc = np.minimum(np.abs(np.einsum("ij,ij->i", beam_dir, normal)), 1.0)
 
     if rng is not None:
-        noise = rng.standard_normal(len(points)) * (lidar.range_noise_m / metres_per_unit)
+        noise = rng.standard_normal(len(points))
         u = rng.random(len(points))
         if lidar.range_noise_m > 0:
-            unit = offset[keep] / np.maximum(rng_units, 1e-12)[:, None]
-            rng_units = np.maximum(rng_units + noise, 0.0)
+            unit = (points - origin[None]) / np.maximum(rng_units, 1e-12)[:, None]
+            rng_units = np.maximum(rng_units + noise * (lidar.range_noise_m / metres_per_unit), 0.0)
             points = origin[None] + unit * rng_units[:, None]
         if not lidar.drop.is_off:
+            incidence = np.rad2deg(np.arccos(cos_inc))
             kept = u < lidar.drop.keep_probability(incidence, rng_units * metres_per_unit, lidar.max_range_m)
-            points, ring, column, rng_units, incidence, cos_inc = (
-                a[kept] for a in (points, ring, column, rng_units, incidence, cos_inc)
-            )
+            points, ring, column, rng_units, cos_inc = (a[kept] for a in (points, ring, column, rng_units, cos_inc))
     range_m = rng_units * metres_per_unit
     intensity = cos_inc / (1.0 + (range_m / INTENSITY_REF_RANGE_M) ** 2)
     return SweepPoints(
@@ -151,12 +185,7 @@ def scan_sweep(
         ring=ring.astype(np.int16),
         column=column.astype(np.int32),
         return_range=rng_units.astype(np.float32),
-        incidence_deg=incidence.astype(np.float32),
+        incidence_deg=np.rad2deg(np.arccos(cos_inc)).astype(np.float32),
         intensity=intensity.astype(np.float32),
         rays_cast=m * k,
     )
-
-
-def _empty(rays: int) -> SweepPoints:
-    f = np.empty(0, dtype=np.float32)
-    return SweepPoints(np.empty((0, 3), np.float32), np.empty(0, np.int16), np.empty(0, np.int32), f, f, f, rays)

@@ -424,6 +424,21 @@ def test_validate_in_progress_manifest(tmp_path):
     assert "interrupted run; re-run the command to resume" in report.errors[0].detail
 
 
+def test_validate_in_progress_still_checks_written_instances(tmp_path):
+    table = mutate(make_sweep_table(IDS[:2]), lambda rows: rows.pop(9))  # car-b sweep 3; car-c not yet written
+    build_dataset(tmp_path, table, status="in_progress")
+    report = validate_dataset(tmp_path)
+    assert checks(report) == {"manifest.status", "rows.sweeps"}
+    (issue,) = report.by_check("rows.sweeps")
+    assert "'car-b'" in issue.detail
+
+
+def test_validate_failed_instance_with_rows_is_a_warning(tmp_path):
+    build_dataset(tmp_path, failures=[{"instance_id": "car-a", "source": "procedural:car-a", "reason": "late"}])
+    report = validate_dataset(tmp_path)
+    assert report.ok and checks(report, "warning") == {"rows.failed_instance"}
+
+
 def test_validate_unknown_kind(tmp_path):
     build_dataset(tmp_path)
     m = Manifest.load(tmp_path)

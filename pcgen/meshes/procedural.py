@@ -225,8 +225,8 @@ _RANGES: dict[str, dict[str, _Range]] = {
     "pickup": dict(
         length=(5.3, 5.9), width=(1.90, 2.05), height=(1.75, 1.95), wheelbase_ratio=(0.60, 0.64),
         wheel_radius=(0.38, 0.42), ground_clearance=(0.22, 0.27), wheel_width=(0.255, 0.285),
-        front_overhang_ratio=(0.36, 0.42), bonnet_w=(1.30, 1.55), roof_w=(1.40, 1.80),
-        boot_w=(1.60, 1.95), nose_h=(0.56, 0.62), cowl_h=(0.64, 0.69), windscreen=(30.0, 38.0),
+        front_overhang_ratio=(0.40, 0.46), bonnet_w=(1.25, 1.45), roof_w=(1.30, 1.60),
+        boot_w=(1.85, 2.10), nose_h=(0.56, 0.62), cowl_h=(0.64, 0.69), windscreen=(30.0, 38.0),
         rear_window=(80.0, 86.0), boot_h=(0.66, 0.72), boot_drop=(0.0, 0.0),
         roof_drop=(0.0, 0.03), belt_h=(0.66, 0.72), tumblehome=(0.10, 0.14),
         front_under=(0.10, 0.16), rear_under=(0.20, 0.30), front_corner=(0.22, 0.34),
@@ -286,24 +286,32 @@ def sample_vehicle_params(index: int, seed: int = 0) -> VehicleParams:
     rear_run = (height - roof_drop - boot_h) / math.tan(math.radians(v["rear_window"]))
     free = length - windscreen_run - rear_run
     weights = v["bonnet_w"] + v["roof_w"] + v["boot_w"]
+    bonnet_length = free * v["bonnet_w"] / weights
+    boot_length = free * v["boot_w"] / weights
+    wheelbase = v["wheelbase_ratio"] * length
     belt = boot_h if body_type == "pickup" else v["belt_h"] * height
+    if body_type == "pickup":
+        # The bed must reach past the rear wheel house; take any shortfall from the cab roof.
+        rear_overhang = (length - wheelbase) * (1.0 - v["front_overhang_ratio"])
+        min_bed = rear_overhang + v["wheel_radius"] + v["arch_clearance"] + 2 * _BED_WALL + 0.1
+        boot_length = max(boot_length, min_bed)
     gc = v["ground_clearance"]
     return VehicleParams(
         body_type=body_type,
         length=length,
         width=v["width"],
         height=height,
-        wheelbase=v["wheelbase_ratio"] * length,
+        wheelbase=wheelbase,
         wheel_radius=v["wheel_radius"],
         wheel_width=v["wheel_width"],
         ground_clearance=gc,
         front_overhang_ratio=v["front_overhang_ratio"],
-        bonnet_length=free * v["bonnet_w"] / weights,
+        bonnet_length=bonnet_length,
         bonnet_height_front=v["nose_h"] * height,
         bonnet_height_rear=cowl,
         windscreen_rake_deg=v["windscreen"],
         rear_window_rake_deg=v["rear_window"],
-        boot_length=free * v["boot_w"] / weights,
+        boot_length=boot_length,
         boot_height=boot_h,
         boot_drop=v["boot_drop"],
         roof_drop=roof_drop,
