@@ -96,6 +96,38 @@ class ShardInfo:
         )
 
 
+def parquet_encoding(schema: pa.Schema) -> dict[str, Any]:
+    """Encoding options that suit shard columns: fast to write, small, still filterable.
+
+    Dictionary encoding only for string columns (it is slow and useless on point lists),
+    statistics only for scalar columns (they serve predicate push-down such as
+    ``instance_id = ...``), and byte-stream split for float lists (better compression of coordinates).
+    """
+    scalar = [f.name for f in schema if not _is_list(f.type)]
+    strings = [f.name for f in schema if pa.types.is_string(f.type)]
+    float_leaves = [_leaf_path(f) for f in schema if _is_list(f.type) and pa.types.is_floating(_leaf_type(f.type))]
+    return {"use_dictionary": strings, "write_statistics": scalar, "use_byte_stream_split": float_leaves}
+
+
+def _is_list(t: pa.DataType) -> bool:
+    return pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t)
+
+
+def _leaf_type(t: pa.DataType) -> pa.DataType:
+    while _is_list(t):
+        t = t.value_type
+    return t
+
+
+def _leaf_path(f: pa.Field) -> str:
+    """Parquet column path of a list field's leaf, e.g. ``points.list.element.list.element``."""
+    path, t = f.name, f.type
+    while _is_list(t):
+        path += ".list.element"
+        t = t.value_type
+    return path
+
+
 def shard_name(prefix: str, index: int) -> str:
     """The file name of shard ``index``: ``f"{prefix}-{index:05d}.parquet"``."""
     return f"{prefix}-{index:05d}.parquet"
@@ -348,6 +380,7 @@ class ShardWriter:
             compression=self.compression,
             row_group_size=self.row_group_size,
             store_schema=True,
+            **parquet_encoding(self.kind.schema),
         )
         data = sink.getvalue().to_pybytes()
         name = shard_name(self.prefix, self.next_index)

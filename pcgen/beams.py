@@ -80,8 +80,15 @@ def visible_window(
     lo, hi = float(rel.min()) - az_margin, float(rel.max()) + az_margin
     if hi - lo >= 2.0 * np.pi:
         return rings, all_columns
-    rel_cols = _wrap(column_azimuths_rad(lidar, phase_deg, all_columns) - centre)
-    columns = np.flatnonzero((rel_cols >= lo) & (rel_cols <= hi))
+    # Columns j with phase + j * step inside [centre + lo, centre + hi], one extra on each side
+    # against rounding (extra beams only cost a cast; a missing one would change the output).
+    step = np.deg2rad(lidar.azimuth_step_deg)
+    phase = np.deg2rad(phase_deg)
+    first = int(np.floor((centre + lo - phase) / step)) - 1
+    last = int(np.ceil((centre + hi - phase) / step)) + 1
+    if last - first + 1 >= lidar.columns:
+        return rings, all_columns
+    columns = np.unique(np.arange(first, last + 1) % lidar.columns)
     return rings, columns
 
 

@@ -40,9 +40,14 @@ class RenderConfig:
     cull: bool = True
     """Cast only the beams that can reach the vehicle's bounding box (same output, faster)."""
 
+    def __post_init__(self) -> None:
+        effective = self.lidar if self.noise else self.lidar.without_noise()
+        object.__setattr__(self, "_effective", effective)  # frozen; derived once
+
     @property
     def effective_lidar(self) -> LidarConfig:
-        return self.lidar if self.noise else self.lidar.without_noise()
+        """The sensor as rendered: noise and drop removed when ``noise`` is false."""
+        return self.__dict__["_effective"]
 
     def to_dict(self) -> dict:
         """JSON-ready resolved config, saved in the manifest (its hash guards resume)."""

@@ -79,7 +79,7 @@ def test_culled_sweep_equals_full_sweep(k):
     caster = EmbreexCaster(v, f)
     bounds = np.stack([v.min(0), v.max(0)])
     rng = np.random.default_rng(5)
-    for trial in range(6):
+    for trial in range(12):
         theta = rng.uniform(-np.pi, np.pi)
         r = [3.0, 15.0, 1.2][trial % 3]  # 1.2: inside the box's horizontal circle
         origin = np.array([r * np.cos(theta), r * np.sin(theta), rng.uniform(-0.5, 0.9)])

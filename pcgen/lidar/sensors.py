@@ -111,8 +111,13 @@ class LidarConfig:
 
     def config_hash(self) -> str:
         """sha256 (16 hex digits) of the canonical JSON of this config."""
+        cached = self.__dict__.get("_hash")
+        if cached is not None:
+            return cached
         text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+        object.__setattr__(self, "_hash", digest)  # frozen: computed once, never changes
+        return digest
 
 
 _TOP_KEYS = {

@@ -65,15 +65,19 @@ class NormalizedMesh:
     metres_per_unit: float
     """Metres per canonical unit."""
 
+    def __post_init__(self) -> None:
+        bounds = np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+        object.__setattr__(self, "_bounds", bounds)  # frozen; derived once
+
     @property
     def bounds(self) -> np.ndarray:
         """(2, 3) axis-aligned bounding box (min, max)."""
-        return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+        return self.__dict__["_bounds"]
 
     @property
     def ground_z(self) -> float:
         """Ground plane height: the lowest vertex (wheel bottoms)."""
-        return float(self.vertices[:, 2].min())
+        return float(self.__dict__["_bounds"][0, 2])
 
 
 def normalize_mesh(

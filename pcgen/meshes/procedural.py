@@ -215,10 +215,10 @@ _RANGES: dict[str, dict[str, _Range]] = {
         length=(4.4, 5.0), width=(1.82, 2.00), height=(1.60, 1.80), wheelbase_ratio=(0.57, 0.61),
         wheel_radius=(0.34, 0.40), ground_clearance=(0.18, 0.23), wheel_width=(0.235, 0.275),
         front_overhang_ratio=(0.45, 0.52), bonnet_w=(1.00, 1.20), roof_w=(1.90, 2.30),
-        boot_w=(0.04, 0.09), nose_h=(0.53, 0.58), cowl_h=(0.62, 0.66), windscreen=(28.0, 36.0),
-        rear_window=(62.0, 78.0), boot_h=(0.60, 0.66), boot_drop=(0.0, 0.02),
+        boot_w=(0.04, 0.09), nose_h=(0.56, 0.62), cowl_h=(0.64, 0.68), windscreen=(30.0, 38.0),
+        rear_window=(66.0, 80.0), boot_h=(0.61, 0.67), boot_drop=(0.0, 0.02),
         roof_drop=(0.01, 0.04), belt_h=(0.60, 0.65), tumblehome=(0.10, 0.15),
-        front_under=(0.08, 0.14), rear_under=(0.12, 0.20), front_corner=(0.25, 0.38),
+        front_under=(0.08, 0.14), rear_under=(0.12, 0.20), front_corner=(0.20, 0.32),
         rear_corner=(0.15, 0.25), nose_r=(0.08, 0.13), tail_r=(0.05, 0.08),
         shoulder_r=(0.06, 0.09), sill_r=(0.05, 0.08), arch_clearance=(0.04, 0.06),
     ),
@@ -226,13 +226,13 @@ _RANGES: dict[str, dict[str, _Range]] = {
         length=(5.3, 5.9), width=(1.90, 2.05), height=(1.75, 1.95), wheelbase_ratio=(0.60, 0.64),
         wheel_radius=(0.38, 0.42), ground_clearance=(0.22, 0.27), wheel_width=(0.255, 0.285),
         front_overhang_ratio=(0.40, 0.46), bonnet_w=(1.25, 1.45), roof_w=(1.30, 1.60),
-        boot_w=(1.85, 2.10), nose_h=(0.56, 0.62), cowl_h=(0.64, 0.69), windscreen=(30.0, 38.0),
+        boot_w=(1.85, 2.10), nose_h=(0.60, 0.65), cowl_h=(0.65, 0.70), windscreen=(30.0, 38.0),
         rear_window=(80.0, 86.0), boot_h=(0.66, 0.72), boot_drop=(0.0, 0.0),
         roof_drop=(0.0, 0.03), belt_h=(0.66, 0.72), tumblehome=(0.10, 0.14),
-        front_under=(0.10, 0.16), rear_under=(0.20, 0.30), front_corner=(0.22, 0.34),
+        front_under=(0.10, 0.16), rear_under=(0.20, 0.30), front_corner=(0.15, 0.26),
         rear_corner=(0.05, 0.08), nose_r=(0.06, 0.10), tail_r=(0.03, 0.05),
         shoulder_r=(0.04, 0.06), sill_r=(0.05, 0.08), arch_clearance=(0.045, 0.065),
-        bed_floor=(0.44, 0.50),
+        bed_floor=(0.40, 0.46),
     ),
     "van": dict(
         length=(4.8, 5.3), width=(1.90, 2.00), height=(1.75, 2.00), wheelbase_ratio=(0.58, 0.62),
@@ -352,8 +352,8 @@ _STATION_SPACING = 0.05
 """Target arc-length spacing of loft stations along the body outline."""
 _FINE_STEP = 0.002
 """Sampling step of the dense grid used to place stations."""
-_RING_COUNTS = (4, 4, 12, 6, 8)
-"""Points per half ring: bottom edge, sill arc, side, shoulder arc, top edge."""
+_RING_COUNTS = (4, 4, 7, 5, 6, 8)
+"""Points per half ring: bottom edge, sill arc, side below / above the belt, shoulder arc, top edge."""
 _TYRE_SEGMENTS = 48
 """Angular segments of each tyre (and wheel well)."""
 _STUB_SEGMENTS = 16
@@ -361,10 +361,6 @@ _STUB_SEGMENTS = 16
 
 _SILL_TUCK = 0.02
 """Fractional inward tuck of the body side at the sill relative to the belt line."""
-_SHOULDER_STEP = 0.02
-"""Fractional inward step of the side glass relative to the body side at the belt line."""
-_SHOULDER_STEP_RISE = 0.06
-"""Height over which the shoulder step is blended in above the belt line."""
 _FRONT_TAPER = 0.03
 """Fractional plan-view narrowing of the body from the front axle to the front bumper."""
 _REAR_TAPER = 0.02
@@ -377,6 +373,8 @@ _WELL_MARGIN = 0.05
 """Gap between the inner face of a tyre and the inner wall of its wheel well."""
 _TYRE_SIDE_INSET = 0.02
 """Inset of the tyre's outer face from the body side at axle height."""
+_SIMPLIFY_TOLERANCE = 1e-4
+"""manifold3d simplification tolerance: removes boolean slivers, moves surfaces < 0.1 mm."""
 _BED_WALL = 0.05
 """Thickness of the pickup bed side walls, tailgate, front wall and wheel-house humps."""
 
@@ -506,13 +504,11 @@ def _stations(p: VehicleParams, profile: np.ndarray) -> np.ndarray:
 
 
 def _width_shape(p: VehicleParams, z: np.ndarray) -> np.ndarray:
-    """Half-width factor at height ``z`` (any shape): sill tuck below the belt, shoulder step
-    and linear tumblehome above it (1.0 exactly at the belt line)."""
+    """Half-width factor at height ``z`` (any shape): quadratic sill tuck below the belt line,
+    linear tumblehome above it; 1.0 exactly at the belt line, where the shoulder crease is."""
     belt, gc = p.belt_height, p.ground_clearance
     lower = 1.0 - _SILL_TUCK * np.clip((belt - z) / max(belt - gc, 1e-6), 0.0, 1.0) ** 2
-    s = np.clip((z - belt) / _SHOULDER_STEP_RISE, 0.0, 1.0)
-    u = np.clip((z - belt) / max(p.height - belt, 1e-6), 0.0, 1.0)
-    upper = 1.0 - _SHOULDER_STEP * s * s * (3.0 - 2.0 * s) - p.tumblehome * u
+    upper = 1.0 - p.tumblehome * np.clip((z - belt) / max(p.height - belt, 1e-6), 0.0, 1.0)
     return np.where(z <= belt, lower, upper)
 
 
@@ -524,7 +520,7 @@ def _section_rings(p: VehicleParams, z_bot: np.ndarray, z_top: np.ndarray, half:
     The ring starts at the bottom centre, runs up the +y side, over the top and down the -y
     side; consecutive rings have corresponding points, so the loft is a plain quad grid.
     """
-    n_bot, n_sill, n_side, n_sh, n_top = _RING_COUNTS
+    n_bot, n_sill, n_low, n_up, n_sh, n_top = _RING_COUNTS
     h = z_top - z_bot
     rz_b = np.minimum(p.sill_radius, 0.25 * h)
     ry_b = np.minimum(p.sill_radius, 0.3 * half)
@@ -546,8 +542,17 @@ def _section_rings(p: VehicleParams, z_bot: np.ndarray, z_top: np.ndarray, half:
     a = -0.5 * np.pi + 0.5 * np.pi * np.arange(n_sill) / n_sill
     parts_y.append(col(cy_b) + col(ry_b) * np.cos(a))
     parts_z.append(col(z_side0) + col(rz_b) * np.sin(a))
-    k = np.arange(n_side) / n_side
-    zs = col(z_side0) + col(z_side1 - z_side0) * k
+    # Side: one run of points below the belt line and one above, so the shoulder crease is
+    # always a ring vertex and corresponding points of neighbouring stations stay comparable.
+    span = z_side1 - z_side0
+    z_split = np.clip(p.belt_height, z_side0 + 0.3 * span, z_side0 + 0.7 * span)
+    zs = np.concatenate(
+        [
+            col(z_side0) + col(z_split - z_side0) * (np.arange(n_low) / n_low),
+            col(z_split) + col(z_side1 - z_split) * (np.arange(n_up) / n_up),
+        ],
+        axis=1,
+    )
     parts_y.append(col(half) * _width_shape(p, zs))
     parts_z.append(zs)
     a = 0.5 * np.pi * np.arange(n_sh) / n_sh
@@ -790,6 +795,7 @@ def build_vehicle_mesh(params: VehicleParams) -> trimesh.Trimesh:
     solid = manifold3d.Manifold.batch_boolean([body, *additions], manifold3d.OpType.Add)
     if solid.status() != manifold3d.Error.NoError:
         raise RuntimeError(f"manifold3d boolean failed: {solid.status()}")
+    solid = solid.simplify(_SIMPLIFY_TOLERANCE)
     out = solid.to_mesh64()
     verts = np.asarray(out.vert_properties, dtype=np.float64)[:, :3].copy()
     faces = np.asarray(out.tri_verts, dtype=np.int64).copy()
