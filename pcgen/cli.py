@@ -53,7 +53,7 @@ def render(
     range_max: Annotated[float, typer.Option(help="Farthest sensor distance, canonical units.")] = 15.0,
     height_min: Annotated[float, typer.Option(help="Lowest sensor height above ground, canonical units.")] = 0.8,
     height_max: Annotated[float, typer.Option(help="Highest sensor height above ground, canonical units.")] = 1.2,
-    backend: Annotated[str, typer.Option(help="Ray-casting back end: embreex or open3d.")] = "embreex",
+    backend: Annotated[str, typer.Option(help="Ray-casting back end: open3d or embreex (both Embree).")] = "open3d",
     no_cull: Annotated[bool, typer.Option("--no-cull", help="Cast the full sweep instead of only the beams that can reach the vehicle.")] = False,
     dataset: Annotated[Optional[str], typer.Option(help="Dataset definition (name or .toml) assigning splits by instance id.")] = None,
     forward: ForwardOpt = None,
@@ -77,8 +77,8 @@ def render(
         items = resolve_meshes(meshes, _axes(forward, up), real_length)
     except (SensorConfigError, MeshError, ValueError) as exc:
         _fail(str(exc))
-    if backend not in ("embreex", "open3d"):
-        _fail(f"--backend {backend!r}: choose embreex or open3d")
+    if backend not in ("open3d", "embreex"):
+        _fail(f"--backend {backend!r}: choose open3d or embreex")
     splits = None
     if dataset is not None:
         from data_manifests import assign_split, load_dataset_definition

@@ -31,6 +31,7 @@ from data_manifests import (
 )
 from pcgen import __version__
 from pcgen.meshes.sources import MeshError, MeshItem, load_mesh
+from pcgen.raycast import check_backend
 from pcgen.render import RenderConfig, sweeps_to_table, render_mesh
 
 __all__ = ["JobError", "RenderSummary", "render_dataset", "points_bound"]
@@ -116,6 +117,10 @@ def render_dataset(
     instance_id)`` is called after each vehicle. Returns a :class:`RenderSummary`.
     """
     start = time.perf_counter()
+    try:
+        check_backend(config.backend)
+    except (ImportError, ValueError) as exc:
+        raise JobError(f"ray-casting back end {config.backend!r} is not usable here: {exc}") from exc
     out = Path(out_dir)
     items = sorted(items, key=lambda it: it.instance_id)
     ids = [it.instance_id for it in items]

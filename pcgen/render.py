@@ -35,8 +35,8 @@ class RenderConfig:
     """Global seed; each instance's randomness comes from (seed, instance id) alone."""
     noise: bool = True
     """False: no range noise and no ray drop (exact geometry)."""
-    backend: str = "embreex"
-    """Ray-casting back end: ``embreex`` or ``open3d`` (both Embree)."""
+    backend: str = "open3d"
+    """Ray-casting back end: ``open3d`` (faster scene builds, the default) or ``embreex``; both Embree."""
     cull: bool = True
     """Cast only the beams that can reach the vehicle's bounding box (same output, faster)."""
 

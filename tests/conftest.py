@@ -76,3 +76,13 @@ def make_sweep_table(instance_ids, sweeps: int = 6, points: int = 50, seed: int 
 def sweep_table():
     """The :func:`make_sweep_table` factory, as a fixture."""
     return make_sweep_table
+
+
+def surface_distance(vertices, faces, points):
+    """(N,) exact float64 distance of each point to a triangle mesh (trimesh + rtree)."""
+    import numpy as np
+    import trimesh
+
+    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False)
+    _, dist, _ = trimesh.proximity.closest_point(mesh, np.asarray(points, dtype=np.float64))
+    return dist

@@ -14,6 +14,8 @@ import pytest
 import trimesh
 from typer.testing import CliRunner
 
+from conftest import surface_distance
+
 from data_manifests import Manifest, validate_dataset
 from pcgen.cli import app
 from pcgen.job import JobError, render_dataset
@@ -158,8 +160,6 @@ def _open_car_with_interior() -> trimesh.Trimesh:
 
 
 def test_open_multipart_mesh_with_interior_renders(tmp_path):
-    import open3d as o3d
-
     mesh = _open_car_with_interior()
     (tmp_path / "m").mkdir()
     mesh.export(tmp_path / "m" / "open.obj")
@@ -173,9 +173,7 @@ def test_open_multipart_mesh_with_interior_renders(tmp_path):
     from pcgen.meshes import load_mesh
 
     norm = load_mesh(items[0]).mesh
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(norm.vertices.astype(np.float32)), o3d.core.Tensor(norm.faces.astype(np.uint32)))
-    dist = scene.compute_distance(o3d.core.Tensor(pts)).numpy()
+    dist = surface_distance(norm.vertices, norm.faces, pts)
     assert dist.max() < 1e-5
 
 
@@ -217,3 +215,70 @@ def test_culled_and_full_render_give_the_same_shards(tmp_path):
     ta = pq.read_table(next((tmp_path / "a").glob("*.parquet")))
     tb = pq.read_table(next((tmp_path / "b").glob("*.parquet")))
     assert ta.equals(tb)
+
+
+def test_both_embree_backends_render_the_same_returns(tmp_path):
+    _write_cars(tmp_path / "m", 1)
+    items = resolve_meshes(str(tmp_path / "m"))
+    render_dataset(items, _config(backend="open3d", noise=False), tmp_path / "a")
+    render_dataset(items, _config(backend="embreex", noise=False), tmp_path / "b")
+    ta = pq.read_table(next((tmp_path / "a").glob("*.parquet")))
+    tb = pq.read_table(next((tmp_path / "b").glob("*.parquet")))
+    assert ta.column("ring").to_pylist() == tb.column("ring").to_pylist()
+    assert ta.column("column").to_pylist() == tb.column("column").to_pylist()
+    pa_ = np.concatenate([np.asarray(p).reshape(-1, 3) for p in ta.column("points").to_pylist()])
+    pb_ = np.concatenate([np.asarray(p).reshape(-1, 3) for p in tb.column("points").to_pylist()])
+    assert np.abs(pa_ - pb_).max() < 1e-5
+
+
+def test_shards_read_with_pandas_polars_duckdb(tmp_path):
+    import duckdb
+    import pandas as pd
+    import polars as pl
+
+    _write_cars(tmp_path / "m", 2)
+    render_dataset(resolve_meshes(str(tmp_path / "m")), _config(), tmp_path / "o")
+    pattern = str(tmp_path / "o" / "sweeps-*.parquet")
+    shard = next((tmp_path / "o").glob("sweeps-*.parquet"))
+    assert len(pd.read_parquet(shard)) == 6
+    assert pl.read_parquet(shard).height == 6
+    n, pts = duckdb.sql(f"select count(*), sum(num_points) from '{pattern}'").fetchall()[0]
+    assert n == 6 and pts == sum(len(p) for p in pq.read_table(shard).column("points").to_pylist())
+    first = pl.read_parquet(shard)["points"][0]
+    assert len(first[0]) == 3
+
+
+def test_meshes_export_writes_normalised_files(tmp_path):
+    r = runner.invoke(app, ["meshes", "export", "procedural:3", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 0, r.output
+    files = sorted(p.name for p in (tmp_path / "x").iterdir())
+    assert files == ["hatchback-0001.ply", "sedan-0000.ply", "wagon-0002.ply"]
+    mesh = trimesh.load(tmp_path / "x" / "sedan-0000.ply", process=False)
+    assert mesh.is_watertight
+    lo, hi = mesh.bounds
+    assert np.isclose(hi[0], 1.0) and np.isclose(lo[0], -1.0) and np.allclose((lo + hi) / 2, 0, atol=1e-9)
+    r = runner.invoke(app, ["meshes", "list", "procedural:2"])
+    assert r.output.split() == ["sedan-0000", "procedural:0:0", "hatchback-0001", "procedural:1:0"]
+
+
+def test_procedural_cars_noise_free_points_on_surface(tmp_path):
+    from pcgen.meshes import load_mesh
+
+    items = resolve_meshes("procedural:6")
+    cfg = RenderConfig(lidar=load_preset("waymo"), poses=PoseConfig(sweeps=6), noise=False)
+    render_dataset(items, cfg, tmp_path / "o", workers=2)
+    assert validate_dataset(tmp_path / "o").ok
+    table = pq.read_table(tmp_path / "o" / "sweeps-00000.parquet")
+    for item in items:
+        rows = table.filter(pa_compute_equal(table, item.instance_id))
+        pts = np.concatenate([np.asarray(p, dtype=np.float32).reshape(-1, 3) for p in rows.column("points").to_pylist()])
+        mesh = load_mesh(item).mesh
+        dist = surface_distance(mesh.vertices, mesh.faces, pts)
+        assert dist.max() < 1e-5, f"{item.instance_id}: worst distance {dist.max():.2e}"
+        assert 300 < len(pts) / 6, "a 6-sweep car must get a realistic number of points"
+
+
+def pa_compute_equal(table, iid):
+    import pyarrow.compute as pc
+
+    return pc.equal(table.column("instance_id"), iid)

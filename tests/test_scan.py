@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import surface_distance
 from pcgen.beams import beam_directions
 from pcgen.lidar import load_preset
 from pcgen.raycast import EmbreexCaster, Open3dCaster, ReferenceCaster, make_caster
@@ -20,14 +21,6 @@ def _car_like():
     m = trimesh.util.concatenate([body, cabin])
     v = m.vertices - 0.5 * (m.vertices.min(0) + m.vertices.max(0))
     return v / np.abs(v).max(), m.faces
-
-
-def _surface_distance(vertices, faces, points):
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
-    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
 
 
 def test_backends_agree_with_reference():
@@ -60,7 +53,7 @@ def test_noise_free_points_lie_on_surface_and_on_their_beams(preset):
     origin = np.array([2.5, -1.5, 0.4])
     sweep = scan_sweep(caster, lidar, origin, 17.0, 2.25, None, np.stack([v.min(0), v.max(0)]))
     assert len(sweep) > 100
-    dist = _surface_distance(v, f, sweep.points)
+    dist = surface_distance(v, f, sweep.points)
     assert dist.max() < 1e-5, f"worst distance to the surface {dist.max():.2e}"
     rel = sweep.points.astype(np.float64) - origin
     elevation = np.rad2deg(np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1])))

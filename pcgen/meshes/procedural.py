@@ -373,8 +373,6 @@ _WELL_MARGIN = 0.05
 """Gap between the inner face of a tyre and the inner wall of its wheel well."""
 _TYRE_SIDE_INSET = 0.02
 """Inset of the tyre's outer face from the body side at axle height."""
-_SIMPLIFY_TOLERANCE = 1e-4
-"""manifold3d simplification tolerance: removes boolean slivers, moves surfaces < 0.1 mm."""
 _BED_WALL = 0.05
 """Thickness of the pickup bed side walls, tailgate, front wall and wheel-house humps."""
 
@@ -606,17 +604,20 @@ def _orient_outward(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
 # --------------------------------------------------------------------------------------------
 
 
-def _revolve_y(profile: np.ndarray, centre: tuple[float, float, float], segments: int) -> tuple[np.ndarray, np.ndarray]:
+def _revolve_y(
+    profile: np.ndarray, centre: tuple[float, float, float], segments: int, angle_offset: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Revolve a (P, 2) profile of (radius, axial offset) about the y-parallel axis through ``centre``.
 
     The profile must start and end on the axis (radius 0) and have positive radius in
-    between; both axis points become poles.  Angles start at the bottom (-z), so a ring of
-    radius ``centre[2]`` touches ``z = 0`` at a vertex.  Returns outward-oriented
+    between; both axis points become poles.  Angles start at the bottom (-z) plus
+    ``angle_offset`` (radians); with no offset a ring of radius ``centre[2]`` touches ``z = 0``
+    at a vertex.  Returns outward-oriented
     ``(vertices (V, 3), faces (F, 3))``.
     """
     r, a = profile[1:-1, 0], profile[1:-1, 1]
     n_ring = len(r)
-    theta = -0.5 * np.pi + 2.0 * np.pi * np.arange(segments) / segments
+    theta = -0.5 * np.pi + angle_offset + 2.0 * np.pi * np.arange(segments) / segments
     cx, cy, cz = centre
     ring_x = cx + r[:, None] * np.cos(theta)
     ring_z = cz + r[:, None] * np.sin(theta)
@@ -640,10 +641,12 @@ def _revolve_y(profile: np.ndarray, centre: tuple[float, float, float], segments
     return _orient_outward(verts, faces)
 
 
-def _cylinder_y(radius: float, y0: float, y1: float, xz: tuple[float, float], segments: int) -> tuple[np.ndarray, np.ndarray]:
+def _cylinder_y(
+    radius: float, y0: float, y1: float, xz: tuple[float, float], segments: int, angle_offset: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Closed cylinder of ``radius`` about the y-parallel axis through (x, z) = ``xz``, y in [y0, y1]."""
     prof = np.array([[0.0, y0], [radius, y0], [radius, y1], [0.0, y1]])
-    return _revolve_y(prof, (xz[0], 0.0, xz[1]), segments)
+    return _revolve_y(prof, (xz[0], 0.0, xz[1]), segments, angle_offset)
 
 
 def _tyre_profile(radius: float, width: float) -> np.ndarray:
@@ -682,6 +685,150 @@ def _box(lo: tuple[float, float, float], hi: tuple[float, float, float]) -> tupl
         dtype=np.int64,
     )
     return _orient_outward(verts, faces)
+
+
+# --------------------------------------------------------------------------------------------
+# Clean-up of boolean slivers and canonical ordering
+# --------------------------------------------------------------------------------------------
+
+_MIN_FACE_HEIGHT = 1e-5
+"""Triangles lower than this (twice the area over the longest edge, metres) are repaired."""
+_MAX_COLLAPSE = 2e-3
+"""Longest edge that may be collapsed while repairing a needle triangle."""
+
+
+def _face_normals_heights(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unnormalised normals (F, 3) and heights (F,) = 2 * area / longest edge of triangles ``faces``."""
+    tri = verts[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    longest = np.linalg.norm(tri - np.roll(tri, -1, axis=1), axis=2).max(axis=1)
+    return cross, np.linalg.norm(cross, axis=1) / np.maximum(longest, 1e-300)
+
+
+def _vertex_faces(faces: np.ndarray, n_verts: int) -> list[np.ndarray]:
+    """For every vertex the indices of the faces that use it (list of V arrays)."""
+    flat = faces.ravel()
+    order = np.argsort(flat, kind="stable")
+    bounds = np.searchsorted(flat[order], np.arange(n_verts + 1))
+    owner = order // 3
+    return [owner[bounds[v]:bounds[v + 1]] for v in range(n_verts)]
+
+
+def _try_collapse(verts, faces, vf, c, a, alive) -> list[int] | None:
+    """Merge vertex ``c`` into its neighbour ``a`` in place; return the touched faces or None.
+
+    Refused when the edge's link condition fails (the result would not be manifold) or a
+    surviving face around ``c`` would flip or become degenerate.
+    """
+    fc = [f for f in vf[c] if alive[f]]
+    fa = [f for f in vf[a] if alive[f]]
+    shared = [f for f in fc if a in faces[f]]
+    if len(shared) != 2:
+        return None
+    nb_c = set(faces[fc].ravel()) - {c}
+    nb_a = set(faces[fa].ravel()) - {a}
+    opposite = {int(v) for f in shared for v in faces[f] if v not in (a, c)}
+    if nb_c & nb_a != opposite:
+        return None
+    moved = [f for f in fc if f not in shared]
+    new = faces[moved].copy()
+    new[new == c] = a
+    n_old, _ = _face_normals_heights(verts, faces[moved])
+    n_new, h_new = _face_normals_heights(verts, new)
+    if np.any(np.einsum("ij,ij->i", n_old, n_new) <= 0.0) or np.any(h_new < _MIN_FACE_HEIGHT):
+        return None
+    faces[moved] = new
+    alive[shared] = False
+    return fc + fa
+
+
+def _try_flip(verts, faces, vf, f1, i, alive) -> list[int] | None:
+    """Flip the edge (faces[f1][i], faces[f1][i+1]) of triangle ``f1`` in place; return touched faces or None.
+
+    Refused unless the two new triangles keep the orientation and are both higher than the
+    lower of the two old ones.
+    """
+    a, b, c = faces[f1][i], faces[f1][(i + 1) % 3], faces[f1][(i + 2) % 3]
+    cand = [f for f in vf[a] if alive[f] and f != f1 and b in faces[f]]
+    if len(cand) != 1:
+        return None
+    f2 = cand[0]
+    d = [v for v in faces[f2] if v not in (a, b)][0]
+    if any(d in faces[f] for f in vf[c] if alive[f]):
+        return None  # edge (c, d) already exists
+    old = faces[[f1, f2]]
+    new = np.array([[a, d, c], [d, b, c]])
+    n_old, h_old = _face_normals_heights(verts, old)
+    n_new, h_new = _face_normals_heights(verts, new)
+    if np.any(n_new @ n_old.sum(axis=0) <= 0.0) or h_new.min() <= h_old.min():
+        return None
+    faces[[f1, f2]] = new
+    vf[d] = np.append(vf[d], f1)
+    vf[a] = vf[a][vf[a] != f2]
+    vf[b] = vf[b][vf[b] != f1]
+    vf[c] = np.append(vf[c], f2)
+    return [f1, f2]
+
+
+def _repair_slivers(verts: np.ndarray, faces: np.ndarray, max_passes: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Remove near-degenerate triangles left by the booleans from a closed manifold mesh.
+
+    A needle (two vertices almost coincident) is fixed by collapsing its short edge, a cap (a
+    vertex almost on the opposite edge) by flipping that edge.  Operations in one pass never
+    share a vertex neighbourhood, and are visited in a fixed order, so the result is
+    deterministic and stays closed and manifold.  Returns compacted ``(vertices, faces)``.
+    """
+    faces = faces.copy()
+    alive = np.ones(len(faces), dtype=bool)
+    for _ in range(max_passes):
+        _, heights = _face_normals_heights(verts, faces)
+        bad = np.flatnonzero(alive & (heights < _MIN_FACE_HEIGHT))
+        if len(bad) == 0:
+            break
+        bad = bad[np.argsort(heights[bad], kind="stable")]
+        vf = _vertex_faces(faces, len(verts))  # may list dead faces; users filter by ``alive``
+        locked = np.zeros(len(verts), dtype=bool)
+        changed = 0
+        for f in bad:
+            if not alive[f] or locked[faces[f]].any():
+                continue
+            tri = verts[faces[f]]
+            edge = np.linalg.norm(tri - np.roll(tri, -1, axis=0), axis=1)  # edge k: vertex k -> k+1
+            i = int(np.argmax(edge))
+            ia, ib, ic = faces[f][i], faces[f][(i + 1) % 3], faces[f][(i + 2) % 3]
+            d_ca, d_cb = edge[(i + 2) % 3], edge[(i + 1) % 3]
+            touched = None
+            if min(d_ca, d_cb) < min(0.1 * edge[i], _MAX_COLLAPSE):
+                target = ia if d_ca <= d_cb else ib
+                touched = _try_collapse(verts, faces, vf, ic, target, alive)
+            if touched is None:
+                touched = _try_flip(verts, faces, vf, f, i, alive)
+            if touched is not None:
+                locked[faces[touched].ravel()] = True
+                changed += 1
+        if changed == 0:
+            break
+    faces = faces[alive]
+    used = np.zeros(len(verts), dtype=bool)
+    used[faces.ravel()] = True
+    remap = np.cumsum(used) - 1
+    return verts[used], remap[faces]
+
+
+def _canonical_order(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sort vertices lexicographically by (x, y, z) and faces by their vertex indices.
+
+    Each face is rotated (winding preserved) to start at its smallest index, so the arrays
+    depend only on the geometry, not on the order in which the booleans emitted it.
+    """
+    order = np.lexsort((verts[:, 2], verts[:, 1], verts[:, 0]))
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    f = rank[faces]
+    shift = np.argmin(f, axis=1)
+    f = np.take_along_axis(f, (shift[:, None] + np.arange(3)[None, :]) % 3, axis=1)
+    f = f[np.lexsort((f[:, 2], f[:, 1], f[:, 0]))]
+    return verts[order], f
 
 
 # --------------------------------------------------------------------------------------------
@@ -787,7 +934,10 @@ def build_vehicle_mesh(params: VehicleParams) -> trimesh.Trimesh:
             cutters.append(_to_manifold(_cylinder_y(arch_r, sgn * well_y_in, sgn * (0.5 * p.width + 0.2), (xo, r), _TYRE_SEGMENTS)))
             prof = tyre_profile * np.array([1.0, sgn])
             additions.append(_to_manifold(_revolve_y(prof, (xo, sgn * y_centre, r), _TYRE_SEGMENTS)))
-            additions.append(_to_manifold(_cylinder_y(0.18 * r, sgn * y_centre, sgn * (well_y_in - 0.12), (xo, r), _STUB_SEGMENTS)))
+            # The stub is coaxial with tyre and well: offset its vertices by half a tyre step
+            # so they never land on the radial fan edges of those discs (boolean slivers).
+            stub = _cylinder_y(0.18 * r, sgn * y_centre, sgn * (well_y_in - 0.12), (xo, r), _STUB_SEGMENTS, math.pi / _TYRE_SEGMENTS)
+            additions.append(_to_manifold(stub))
     if p.body_type == "pickup":
         cutters.append(_pickup_bed_cutter(p, x_shift, well_y_in))
 
@@ -795,10 +945,11 @@ def build_vehicle_mesh(params: VehicleParams) -> trimesh.Trimesh:
     solid = manifold3d.Manifold.batch_boolean([body, *additions], manifold3d.OpType.Add)
     if solid.status() != manifold3d.Error.NoError:
         raise RuntimeError(f"manifold3d boolean failed: {solid.status()}")
-    solid = solid.simplify(_SIMPLIFY_TOLERANCE)
     out = solid.to_mesh64()
     verts = np.asarray(out.vert_properties, dtype=np.float64)[:, :3].copy()
     faces = np.asarray(out.tri_verts, dtype=np.int64).copy()
+    verts, faces = _repair_slivers(verts, faces)
+    verts, faces = _canonical_order(verts, faces)
     centre = 0.5 * (verts.min(axis=0) + verts.max(axis=0))
     verts[:, 0] -= centre[0]
     verts[:, 1] -= centre[1]

@@ -7,7 +7,8 @@ from pcgen.raycast.casters import (
     Open3dCaster,
     RayCaster,
     ReferenceCaster,
+    check_backend,
     make_caster,
 )
 
-__all__ = ["BACKENDS", "EmbreexCaster", "Hits", "Open3dCaster", "RayCaster", "ReferenceCaster", "make_caster"]
+__all__ = ["BACKENDS", "EmbreexCaster", "Hits", "Open3dCaster", "RayCaster", "ReferenceCaster", "make_caster", "check_backend"]

@@ -1,6 +1,7 @@
 """First-hit ray casters behind one small interface.
 
-Two Embree back ends (``embreex``, the default, and open3d's ``RaycastingScene``) and a slow,
+Two Embree back ends (open3d's ``RaycastingScene``, the default because it builds scenes about 3x
+faster, and ``embreex``) and a slow,
 obviously correct numpy reference (Moller-Trumbore against every triangle) used by tests.
 Optional back ends are imported lazily, with a clear error when missing.
 """
@@ -20,6 +21,7 @@ __all__ = [
     "ReferenceCaster",
     "BACKENDS",
     "make_caster",
+    "check_backend",
 ]
 
 
@@ -174,7 +176,13 @@ class ReferenceCaster:
 BACKENDS = {"embreex": EmbreexCaster, "open3d": Open3dCaster, "reference": ReferenceCaster}
 
 
-def make_caster(vertices: np.ndarray, faces: np.ndarray, backend: str = "embreex") -> RayCaster:
+def check_backend(backend: str) -> None:
+    """Raise ``ValueError``/``ImportError`` (with the fix) unless ``backend`` can cast here."""
+    tri = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    make_caster(tri, np.array([[0, 1, 2]]), backend).cast(np.array([[0.2, 0.2, 1.0]]), np.array([[0.0, 0.0, -1.0]]))
+
+
+def make_caster(vertices: np.ndarray, faces: np.ndarray, backend: str = "open3d") -> RayCaster:
     """A caster for one mesh; ``backend`` is one of :data:`BACKENDS`."""
     try:
         cls = BACKENDS[backend]
