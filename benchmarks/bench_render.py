@@ -1,8 +1,9 @@
 """Render throughput on the procedural set, measured side by side in one run.
 
 For each LiDAR preset and ray-casting back end it reports, per 6-sweep instance (K = 1):
-- the renderer's time: scene build + culled casting + post-processing + Arrow rows + Parquet bytes;
-- the bare Embree cast of exactly the same culled rays on a prebuilt scene;
+- the renderer's time: scene build + culled casting + post-processing + Arrow rows + its share of
+  writing a zstd shard of all instances (as the job writes);
+- bare Embree: the scene build alone, and the cast of exactly the same culled rays on it;
 - a naive full-sweep cast (every beam of the revolution) on the same scene;
 and the ratios between them. Mesh generation is timed separately (it is data preparation).
 
@@ -18,6 +19,7 @@ import platform
 import time
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from data_manifests import SWEEPS
@@ -69,45 +71,51 @@ def main() -> None:
     print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}")
     print(f"procedural set: {len(meshes)} vehicles, mean {tris:.0f} triangles, generation {gen_s * 1e3:.1f} ms each (not in the numbers below)\n")
     header = (
-        f"{'lidar':6} {'backend':8} {'ms/inst':>8} {'build ms':>8} {'rays/inst':>9} {'pts/inst':>8} "
-        f"{'Mrays/s':>7} {'bare ms':>7} {'render/bare':>11} {'(excl build)':>12} {'full ms':>8} {'full/render':>11}"
+        f"{'lidar':6} {'backend':8} {'ms/inst':>8} {'(write)':>7} {'rays/inst':>9} {'pts/inst':>8} {'Mrays/s':>7} "
+        f"{'build':>6} {'cast':>6} {'render/(build+cast)':>19} {'render-build/cast':>17} {'full ms':>8} {'full/render':>11}"
     )
     print(header)
     print("-" * len(header))
     for lidar_name in ("waymo", "kitti"):
-        config = RenderConfig(lidar=load_preset(lidar_name), poses=PoseConfig(sweeps=6))
         for backend in ("open3d", "embreex"):
-            cfg = RenderConfig(lidar=config.lidar, poses=config.poses, backend=backend)
+            cfg = RenderConfig(lidar=load_preset(lidar_name), poses=PoseConfig(sweeps=6), backend=backend)
             render_s = build_s = bare_s = full_s = 0.0
             rays = points = 0
+            tables = []
             for lm in meshes:
                 iid = lm.item.instance_id
-
-                def render_once():
-                    table = sweeps_to_table(lm, render_mesh(lm, cfg), cfg, "all")
-                    pq.write_table(table, io.BytesIO(), compression="zstd", **parquet_encoding(SWEEPS.schema))
-                    return table
-
-                render_s += _best(render_once, args.repeats)
-                build_s += _best(lambda: make_caster(lm.mesh.vertices, lm.mesh.faces, backend).cast(
-                    np.zeros((1, 3)), np.array([[1.0, 0, 0]])), args.repeats)
+                render_s += _best(lambda: sweeps_to_table(lm, render_mesh(lm, cfg), cfg, "all"), args.repeats)
+                build_s += _best(
+                    lambda: make_caster(lm.mesh.vertices, lm.mesh.faces, backend).cast(np.zeros((1, 3)), np.array([[1.0, 0, 0]])),
+                    args.repeats,
+                )
                 caster = make_caster(lm.mesh.vertices, lm.mesh.faces, backend)
                 o, d = _rays(lm.mesh, cfg, iid, full=False)
                 bare_s += _best(lambda: caster.cast(o, d), args.repeats)
                 fo, fd = _rays(lm.mesh, cfg, iid, full=True)
                 full_s += _best(lambda: caster.cast(fo, fd), 1)
                 rays += len(d)
-                points += int(np.sum(render_once().column("num_points").to_numpy()))
+                table = sweeps_to_table(lm, render_mesh(lm, cfg), cfg, "all")
+                points += int(np.sum(table.column("num_points").to_numpy()))
+                tables.append(table)
+            # Writing as the job does: all instances into one zstd shard with the shard encodings.
+            shard = pa.concat_tables(tables).combine_chunks()
+            write_s = _best(
+                lambda: pq.write_table(shard, io.BytesIO(), compression="zstd", row_group_size=128, **parquet_encoding(SWEEPS.schema)),
+                args.repeats,
+            )
             n = len(meshes)
+            total = render_s + write_s
             print(
-                f"{lidar_name:6} {backend:8} {render_s / n * 1e3:8.2f} {build_s / n * 1e3:8.2f} {rays / n:9.0f} "
-                f"{points / n:8.0f} {rays / render_s / 1e6:7.2f} {bare_s / n * 1e3:7.2f} {render_s / bare_s:11.1f} "
-                f"{(render_s - build_s) / bare_s:12.2f} {full_s / n * 1e3:8.1f} {full_s / render_s:11.1f}"
+                f"{lidar_name:6} {backend:8} {total / n * 1e3:8.2f} {write_s / n * 1e3:7.2f} {rays / n:9.0f} {points / n:8.0f} "
+                f"{rays / total / 1e6:7.2f} {build_s / n * 1e3:6.2f} {bare_s / n * 1e3:6.2f} {total / (build_s + bare_s):19.2f} "
+                f"{(total - build_s) / bare_s:17.2f} {full_s / n * 1e3:8.1f} {full_s / total:11.1f}"
             )
     print(
-        "\nms/inst: one 6-sweep instance, everything but mesh generation (scene build, casting, FPA/noise/drop, "
-        "Arrow rows, Parquet bytes).\nbare: Embree cast of the same culled rays on a prebuilt scene. full: naive cast "
-        "of every beam of the 6 revolutions on a prebuilt scene."
+        "\nms/inst: one 6-sweep instance, everything but mesh generation: scene build, culled casting, FPA/noise/drop, "
+        "Arrow rows, and its share of\nwriting the shard (write). build: Embree scene build alone; cast: the same culled "
+        "rays cast on a prebuilt scene; full: a naive cast of\nevery beam of the 6 revolutions on a prebuilt scene. "
+        "Times are the best of --repeats runs."
     )
 
 

@@ -718,7 +718,8 @@ def _try_collapse(verts, faces, vf, c, a, alive) -> list[int] | None:
     """Merge vertex ``c`` into its neighbour ``a`` in place; return the touched faces or None.
 
     Refused when the edge's link condition fails (the result would not be manifold) or a
-    surviving face around ``c`` would flip or become degenerate.
+    sound face around ``c`` would flip or become degenerate; faces that are already slivers
+    may stay so (a later pass repairs them).
     """
     fc = [f for f in vf[c] if alive[f]]
     fa = [f for f in vf[a] if alive[f]]
@@ -733,9 +734,11 @@ def _try_collapse(verts, faces, vf, c, a, alive) -> list[int] | None:
     moved = [f for f in fc if f not in shared]
     new = faces[moved].copy()
     new[new == c] = a
-    n_old, _ = _face_normals_heights(verts, faces[moved])
+    n_old, h_old = _face_normals_heights(verts, faces[moved])
     n_new, h_new = _face_normals_heights(verts, new)
-    if np.any(np.einsum("ij,ij->i", n_old, n_new) <= 0.0) or np.any(h_new < _MIN_FACE_HEIGHT):
+    sound = h_old >= _MIN_FACE_HEIGHT
+    flipped = np.einsum("ij,ij->i", n_old, n_new) <= 0.0
+    if np.any(sound & (flipped | (h_new < _MIN_FACE_HEIGHT))):
         return None
     faces[moved] = new
     alive[shared] = False
@@ -794,15 +797,15 @@ def _repair_slivers(verts: np.ndarray, faces: np.ndarray, max_passes: int = 8) -
                 continue
             tri = verts[faces[f]]
             edge = np.linalg.norm(tri - np.roll(tri, -1, axis=0), axis=1)  # edge k: vertex k -> k+1
-            i = int(np.argmax(edge))
-            ia, ib, ic = faces[f][i], faces[f][(i + 1) % 3], faces[f][(i + 2) % 3]
-            d_ca, d_cb = edge[(i + 2) % 3], edge[(i + 1) % 3]
+            i_long, i_short = int(np.argmax(edge)), int(np.argmin(edge))
             touched = None
-            if min(d_ca, d_cb) < min(0.1 * edge[i], _MAX_COLLAPSE):
-                target = ia if d_ca <= d_cb else ib
-                touched = _try_collapse(verts, faces, vf, ic, target, alive)
+            if edge[i_short] < _MAX_COLLAPSE and (edge[i_short] < 0.1 * edge[i_long] or edge[i_long] < _MAX_COLLAPSE):
+                u, w = faces[f][i_short], faces[f][(i_short + 1) % 3]
+                touched = _try_collapse(verts, faces, vf, w, u, alive)
+                if touched is None:
+                    touched = _try_collapse(verts, faces, vf, u, w, alive)
             if touched is None:
-                touched = _try_flip(verts, faces, vf, f, i, alive)
+                touched = _try_flip(verts, faces, vf, f, i_long, alive)
             if touched is not None:
                 locked[faces[touched].ravel()] = True
                 changed += 1

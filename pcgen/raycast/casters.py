@@ -120,13 +120,16 @@ class Open3dCaster:
         n = len(origins)
         if n == 0:
             return Hits(np.empty(0), np.empty((0, 3)), np.empty(0, dtype=np.int64))
-        rays = np.hstack([origins, directions]).astype(np.float32)
+        rays = np.empty((n, 6), dtype=np.float32)
+        rays[:, :3] = origins
+        rays[:, 3:] = directions
         res = self._scene.cast_rays(self._o3d.core.Tensor(rays), nthreads=self._nthreads)
-        t = res["t_hit"].numpy().astype(np.float64)
+        t = res["t_hit"].numpy().astype(np.float64)  # inf on a miss
         hit = np.isfinite(t)
-        face = np.where(hit, res["primitive_ids"].numpy().astype(np.int64), -1)
-        normal = np.where(hit[:, None], _unit_normals(res["primitive_normals"].numpy()), 0.0)
-        return Hits(t=np.where(hit, t, np.inf), normal=normal, face=face)
+        face = res["primitive_ids"].numpy().astype(np.int64)
+        face[~hit] = -1
+        normal = res["primitive_normals"].numpy().astype(np.float64)  # unit length, 0 on a miss
+        return Hits(t=t, normal=normal, face=face)
 
 
 class ReferenceCaster:
