@@ -35,6 +35,11 @@ from .manifest import (
     recover_shards,
 )
 from .schemas import (
+    LATENT_KINDS,
+    SDF_SAMPLES,
+    SDF_SCHEMA,
+    latent_schema,
+    latents_kind,
     KIND_KEY,
     REQUIRED_SWEEP_COLUMNS,
     SWEEP_SCHEMA,
@@ -66,6 +71,11 @@ __all__ = [
     "REQUIRED_SWEEP_COLUMNS",
     "shard_kind",
     "schema_metadata",
+    "SDF_SCHEMA",
+    "SDF_SAMPLES",
+    "LATENT_KINDS",
+    "latent_schema",
+    "latents_kind",
     # shards
     "ShardInfo",
     "ShardWriter",

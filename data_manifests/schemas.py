@@ -23,6 +23,11 @@ __all__ = [
     "REQUIRED_SWEEP_COLUMNS",
     "shard_kind",
     "schema_metadata",
+    "SDF_SCHEMA",
+    "SDF_SAMPLES",
+    "LATENT_KINDS",
+    "latent_schema",
+    "latents_kind",
 ]
 
 KIND_KEY = b"data_manifests.kind"
@@ -92,7 +97,55 @@ REQUIRED_SWEEP_COLUMNS = (
 )
 """Columns that consumers rely on by name; never renamed."""
 
-_KINDS = {SWEEPS.name: SWEEPS}
+SDF_SCHEMA = pa.schema(
+    [
+        pa.field("instance_id", pa.string(), nullable=False),
+        pa.field("num_samples", pa.int32(), nullable=False),
+        # Query points in the canonical frame and their signed distances (negative inside).
+        pa.field("xyz", pa.list_(_vec3), nullable=False),
+        pa.field("sdf", pa.list_(pa.float32()), nullable=False),
+        pa.field("split", pa.string(), nullable=False),
+        pa.field("source", pa.string(), nullable=False),
+        pa.field("mesh_sha256", pa.string(), nullable=True),
+        pa.field("metres_per_unit", pa.float32(), nullable=False),
+        pa.field("seed", pa.int64(), nullable=False),
+        pa.field("sign_method", pa.string(), nullable=False),
+    ]
+)
+
+SDF_SAMPLES = ShardKind(name="sdf", schema=SDF_SCHEMA, version="1.0")
+"""DeepSDF training samples: one row per mesh (list columns ``xyz`` and ``sdf``)."""
+
+LATENT_KINDS = ("ground_truth", "sweep", "stacked", "predicted")
+"""Values of the latents ``kind`` column: a training shape's code, one sweep's, all sweeps stacked,
+or predicted by MV-DeepSDF."""
+
+
+def latent_schema(dim: int) -> pa.Schema:
+    """Schema of a latents shard for codes of ``dim`` floats (the decoder's latent size)."""
+    if dim < 1:
+        raise ValueError(f"latent dim must be >= 1, got {dim}")
+    return pa.schema(
+        [
+            pa.field("instance_id", pa.string(), nullable=False),
+            # null for a code of the whole vehicle (ground truth, stacked, predicted).
+            pa.field("sweep_index", pa.int32(), nullable=True),
+            pa.field("kind", pa.string(), nullable=False),
+            pa.field("latent", pa.list_(pa.float32(), dim), nullable=False),
+            pa.field("final_loss", pa.float32(), nullable=True),
+            pa.field("iterations", pa.int32(), nullable=True),
+            pa.field("decoder_id", pa.string(), nullable=False),
+            pa.field("protocol", pa.string(), nullable=False),
+        ]
+    )
+
+
+def latents_kind(dim: int) -> ShardKind:
+    """The latents shard kind for codes of ``dim`` floats."""
+    return ShardKind(name="latents", schema=latent_schema(dim), version="1.0")
+
+
+_KINDS = {SWEEPS.name: SWEEPS, SDF_SAMPLES.name: SDF_SAMPLES}
 
 
 def shard_kind(name: str) -> ShardKind:

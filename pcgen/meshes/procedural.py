@@ -12,11 +12,12 @@ Construction (all lengths in metres)
    is built from bonnet, windscreen, roof, rear-window and boot/bed segments whose corners are
    blended with quadratic Bezier fillets.  The underside ``z_bot(x)`` sits at the ground
    clearance between the axles and rises towards both bumpers; the plan-view half-width
-   ``w(x)`` tapers slightly towards the ends.  Both ends are rounded with circular fillets in
-   plan view (corner radius), at the top (nose / tail edge) and at the bottom (chin).
+   ``w(x)`` is widest at mid-wheelbase and tapers slightly towards the ends.  Both ends are
+   rounded with circular fillets in plan view (corner radius), at the top (nose / tail edge)
+   and at the bottom (chin).
 2. The body is *lofted* along ``x``: each station carries one closed cross-section ring in the
    ``(y, z)`` plane -- a rounded box whose side follows ``w(x) * shape(z)``, where ``shape``
-   tucks the sill in slightly and applies a shoulder step plus tumblehome above the belt line.
+   tucks the sill in slightly and applies tumblehome above the belt line (shoulder crease).
    Stations are spaced by arc length of the outline so steep segments get enough of them.
    The two end rings are closed with planar fans.
 3. `manifold3d` booleans subtract the wheel wells (cylinders covering only the outer part of
@@ -24,12 +25,17 @@ Construction (all lengths in metres)
    minus the wheel-house humps, leaving walls, a floor and a tailgate) and add four revolved
    tyres (tread, rounded shoulders, recessed rims) plus short axle stubs that tie each wheel
    to the body, so the result is one closed, manifold, outward-oriented solid.
+4. The few near-degenerate sliver triangles the booleans leave are repaired by edge collapses
+   and flips, and the arrays are put into a canonical order (vertices sorted by position).
 
 Output frame: x forward (front at +x), y left, z up; the ground plane is ``z = 0`` (tyre
 bottoms touch it exactly), and the bounding-box centre has ``x = y = 0``.
 
-Manifold booleans were checked to be deterministic here (same input -> same output arrays,
-also across processes); a test in ``tests/test_procedural.py`` guards this.
+manifold3d booleans were checked to be deterministic (same input -> byte-identical output,
+across repeated calls, concurrent threads and fresh processes); the canonical ordering makes
+the result independent of the order in which a parallel boolean emits triangles, and
+``tests/test_procedural.py`` guards the byte identity.  A typical vehicle has ~19-24k
+triangles and builds in ~0.1 s on one CPU core.
 """
 
 from __future__ import annotations
@@ -365,6 +371,10 @@ _FRONT_TAPER = 0.03
 """Fractional plan-view narrowing of the body from the front axle to the front bumper."""
 _REAR_TAPER = 0.02
 """Fractional plan-view narrowing of the body from the rear axle to the rear bumper."""
+_PLAN_BULGE = 0.006
+"""Fractional plan-view narrowing at the axles relative to mid-wheelbase (no straight side strips)."""
+_UNDERBODY_CAMBER = 0.012
+"""Rise of the underbody from the centre line to the sills (keeps the floor non-planar)."""
 _CROWN = 0.025
 """Transverse camber of roof / bonnet / boot: the centre line is this much above the edges."""
 _CHIN_RADIUS = 0.08
@@ -480,7 +490,10 @@ def _outline(p: VehicleParams, profile: np.ndarray, x: np.ndarray) -> tuple[np.n
     z_bot = gc + (p.front_underside_height - gc) * u_f**1.5 + (p.rear_underside_height - gc) * u_r**1.5
     z_bot = z_bot + _round_off(_CHIN_RADIUS, d_front) + _round_off(_CHIN_RADIUS, x)
 
-    half = 0.5 * p.width * (1.0 - _FRONT_TAPER * u_f**2 - _REAR_TAPER * u_r**2)
+    # Gently curved everywhere in plan view (widest at mid-wheelbase): no side strip of the
+    # loft is exactly planar, so the booleans never re-triangulate long coplanar polygons.
+    s_mid = (x - 0.5 * (x_rear + x_front)) / (0.5 * p.wheelbase)
+    half = 0.5 * p.width * (1.0 - _PLAN_BULGE * s_mid**2 - _FRONT_TAPER * u_f**2 - _REAR_TAPER * u_r**2)
     half = half - _round_off(p.front_corner_radius, d_front) - _round_off(p.rear_corner_radius, x)
     return z_bot, z_top, half
 
@@ -513,7 +526,8 @@ def _width_shape(p: VehicleParams, z: np.ndarray) -> np.ndarray:
 def _section_rings(p: VehicleParams, z_bot: np.ndarray, z_top: np.ndarray, half: np.ndarray) -> np.ndarray:
     """Cross-section rings for S stations, (S, M, 2) array of (y, z).
 
-    Each ring is a rounded box: flat bottom at ``z_bot``, elliptic sill arcs, sides at
+    Each ring is a rounded box: an underbody at ``z_bot`` on the centre line with a slight
+    camber towards the sills, elliptic sill arcs, sides at
     ``half * shape(z)``, elliptic shoulder arcs and a cambered top whose centre is at ``z_top``.
     The ring starts at the bottom centre, runs up the +y side, over the top and down the -y
     side; consecutive rings have corresponding points, so the loft is a plain quad grid.
@@ -524,7 +538,8 @@ def _section_rings(p: VehicleParams, z_bot: np.ndarray, z_top: np.ndarray, half:
     ry_b = np.minimum(p.sill_radius, 0.3 * half)
     rz_t = np.minimum(p.shoulder_radius, 0.3 * h)
     crown = np.minimum(_CROWN, 0.1 * h)
-    z_side0 = z_bot + rz_b
+    camber = np.minimum(_UNDERBODY_CAMBER, 0.05 * h)
+    z_side0 = z_bot + camber + rz_b
     z_side1 = z_top - crown - rz_t
     hw_side0 = half * _width_shape(p, z_side0)
     hw_side1 = half * _width_shape(p, z_side1)
@@ -536,7 +551,7 @@ def _section_rings(p: VehicleParams, z_bot: np.ndarray, z_top: np.ndarray, half:
     parts_y, parts_z = [], []
     k = np.arange(n_bot) / n_bot
     parts_y.append(col(cy_b) * k)
-    parts_z.append(np.repeat(col(z_bot), n_bot, axis=1))
+    parts_z.append(col(z_bot) + col(camber) * k * k)
     a = -0.5 * np.pi + 0.5 * np.pi * np.arange(n_sill) / n_sill
     parts_y.append(col(cy_b) + col(ry_b) * np.cos(a))
     parts_z.append(col(z_side0) + col(rz_b) * np.sin(a))
@@ -884,7 +899,7 @@ def _check_geometry(p: VehicleParams, profile: np.ndarray) -> None:
         raise ValueError(f"infeasible {p.body_type} parameters: " + "; ".join(problems))
 
 
-def _pickup_bed_cutter(p: VehicleParams, x_shift: float, well_y_in: float) -> manifold3d.Manifold:
+def _pickup_bed_cutter(p: VehicleParams, profile: np.ndarray, x_shift: float, well_y_in: float) -> manifold3d.Manifold:
     """Solid removed from a pickup body to open the cargo bed (output frame).
 
     A box spanning the bed between tailgate and cab, from the floor to above the roof,
@@ -893,8 +908,8 @@ def _pickup_bed_cutter(p: VehicleParams, x_shift: float, well_y_in: float) -> ma
     x_rear, _ = _axles(p)
     x0 = max(_BED_WALL, 0.6 * p.rear_corner_radius) + x_shift
     x1 = p.boot_length - _BED_WALL + x_shift
-    half_rail = 0.5 * p.width * (1.0 - _REAR_TAPER) * float(_width_shape(p, np.array(p.boot_height - p.shoulder_radius)))
-    y_half = half_rail - _BED_WALL
+    _, _, half = _outline(p, profile, np.linspace(x0 - x_shift, x1 - x_shift, 64))
+    y_half = float(half.min()) * float(_width_shape(p, np.array(p.boot_height))) - _BED_WALL
     box = _to_manifold(_box((x0, -y_half, p.bed_floor_height), (x1, y_half, p.height + 0.5)))
     hump_r = p.wheel_radius + p.arch_clearance + _BED_WALL
     humps = [
@@ -942,7 +957,7 @@ def build_vehicle_mesh(params: VehicleParams) -> trimesh.Trimesh:
             stub = _cylinder_y(0.18 * r, sgn * y_centre, sgn * (well_y_in - 0.12), (xo, r), _STUB_SEGMENTS, math.pi / _TYRE_SEGMENTS)
             additions.append(_to_manifold(stub))
     if p.body_type == "pickup":
-        cutters.append(_pickup_bed_cutter(p, x_shift, well_y_in))
+        cutters.append(_pickup_bed_cutter(p, profile, x_shift, well_y_in))
 
     body = manifold3d.Manifold.batch_boolean([body, *cutters], manifold3d.OpType.Subtract)
     solid = manifold3d.Manifold.batch_boolean([body, *additions], manifold3d.OpType.Add)
