@@ -812,14 +812,21 @@ def _repair_slivers(verts: np.ndarray, faces: np.ndarray, max_passes: int = 8) -
                 continue
             tri = verts[faces[f]]
             edge = np.linalg.norm(tri - np.roll(tri, -1, axis=0), axis=1)  # edge k: vertex k -> k+1
-            i_long, i_short = int(np.argmax(edge)), int(np.argmin(edge))
-            touched = None
-            if edge[i_short] < _MAX_COLLAPSE and (edge[i_short] < 0.1 * edge[i_long] or edge[i_long] < _MAX_COLLAPSE):
-                u, w = faces[f][i_short], faces[f][(i_short + 1) % 3]
-                touched = _try_collapse(verts, faces, vf, w, u, alive)
+            by_length = np.argsort(edge, kind="stable")
+            i_long = int(by_length[2])
+            # Candidate repairs, most natural first: a needle collapses its short edge, a cap
+            # flips its long edge; the other edges are fallbacks.
+            collapses = [
+                (faces[f][k], faces[f][(k + 1) % 3]) for k in by_length[:2] if edge[k] < _MAX_COLLAPSE
+            ]
+            needle = edge[by_length[0]] < 0.1 * edge[i_long] or edge[i_long] < _MAX_COLLAPSE
+            touched = None if needle else _try_flip(verts, faces, vf, f, i_long, alive)
+            for u, w in collapses:
+                if touched is None:
+                    touched = _try_collapse(verts, faces, vf, w, u, alive)
                 if touched is None:
                     touched = _try_collapse(verts, faces, vf, u, w, alive)
-            if touched is None:
+            if touched is None and needle:
                 touched = _try_flip(verts, faces, vf, f, i_long, alive)
             if touched is not None:
                 locked[faces[touched].ravel()] = True
@@ -899,7 +906,9 @@ def _check_geometry(p: VehicleParams, profile: np.ndarray) -> None:
         raise ValueError(f"infeasible {p.body_type} parameters: " + "; ".join(problems))
 
 
-def _pickup_bed_cutter(p: VehicleParams, profile: np.ndarray, x_shift: float, well_y_in: float) -> manifold3d.Manifold:
+def _pickup_bed_cutter(
+    p: VehicleParams, profile: np.ndarray, x_shift: float, well_y_in: float
+) -> manifold3d.Manifold:
     """Solid removed from a pickup body to open the cargo bed (output frame).
 
     A box spanning the bed between tailgate and cab, from the floor to above the roof,
@@ -912,11 +921,42 @@ def _pickup_bed_cutter(p: VehicleParams, profile: np.ndarray, x_shift: float, we
     y_half = float(half.min()) * float(_width_shape(p, np.array(p.boot_height))) - _BED_WALL
     box = _to_manifold(_box((x0, -y_half, p.bed_floor_height), (x1, y_half, p.height + 0.5)))
     hump_r = p.wheel_radius + p.arch_clearance + _BED_WALL
+    axle_xz = (x_rear + x_shift, p.wheel_radius)
     humps = [
-        _to_manifold(_cylinder_y(hump_r, sgn * (well_y_in - _BED_WALL), sgn * (p.width), (x_rear + x_shift, p.wheel_radius), _TYRE_SEGMENTS))
+        _to_manifold(_cylinder_y(hump_r, sgn * (well_y_in - _BED_WALL), sgn * p.width, axle_xz, _TYRE_SEGMENTS))
         for sgn in (1.0, -1.0)
     ]
     return manifold3d.Manifold.batch_boolean([box, *humps], manifold3d.OpType.Subtract)
+
+
+def _wheel_parts(
+    p: VehicleParams, x_shift: float
+) -> tuple[list[manifold3d.Manifold], list[manifold3d.Manifold], float]:
+    """Wheel wells to subtract and tyres + axle stubs to add, in the output frame.
+
+    Each tyre's outer face sits just inside the body side at axle height; its well is a
+    cylinder of radius ``wheel_radius + arch_clearance`` from ``well_y_in`` (|y|) outwards.
+    Returns ``(cutters, additions, well_y_in)``.
+    """
+    r, ww = p.wheel_radius, p.wheel_width
+    y_out = 0.5 * p.width * float(_width_shape(p, np.array(r))) - _TYRE_SIDE_INSET
+    y_centre = y_out - 0.5 * ww
+    well_y_in = y_out - ww - _WELL_MARGIN
+    arch_r = r + p.arch_clearance
+    tyre_profile = _tyre_profile(r, ww)
+    # The stub is coaxial with tyre and well: offset its vertices by half a tyre step so they
+    # never land on the radial fan edges of those discs (which would make boolean slivers).
+    stub_offset = math.pi / _TYRE_SEGMENTS
+    cutters, additions = [], []
+    for xa in _axles(p):
+        xz = (xa + x_shift, r)
+        for sgn in (1.0, -1.0):
+            well = _cylinder_y(arch_r, sgn * well_y_in, sgn * (0.5 * p.width + 0.2), xz, _TYRE_SEGMENTS)
+            tyre = _revolve_y(tyre_profile * np.array([1.0, sgn]), (xz[0], sgn * y_centre, r), _TYRE_SEGMENTS)
+            stub = _cylinder_y(0.18 * r, sgn * y_centre, sgn * (well_y_in - 0.12), xz, _STUB_SEGMENTS, stub_offset)
+            cutters.append(_to_manifold(well))
+            additions += [_to_manifold(tyre), _to_manifold(stub)]
+    return cutters, additions, well_y_in
 
 
 def build_vehicle_mesh(params: VehicleParams) -> trimesh.Trimesh:
@@ -938,24 +978,7 @@ def build_vehicle_mesh(params: VehicleParams) -> trimesh.Trimesh:
     body_v, body_f = _loft(xs + x_shift, rings)
     body = _to_manifold((body_v, body_f))
 
-    # Wheels: tyre outer face just inside the body side at axle height.
-    r, ww = p.wheel_radius, p.wheel_width
-    y_out = 0.5 * p.width * float(_width_shape(p, np.array(r))) - _TYRE_SIDE_INSET
-    y_centre = y_out - 0.5 * ww
-    well_y_in = y_out - ww - _WELL_MARGIN
-    arch_r = r + p.arch_clearance
-    tyre_profile = _tyre_profile(r, ww)
-    cutters, additions = [], []
-    for xa in _axles(p):
-        xo = xa + x_shift
-        for sgn in (1.0, -1.0):
-            cutters.append(_to_manifold(_cylinder_y(arch_r, sgn * well_y_in, sgn * (0.5 * p.width + 0.2), (xo, r), _TYRE_SEGMENTS)))
-            prof = tyre_profile * np.array([1.0, sgn])
-            additions.append(_to_manifold(_revolve_y(prof, (xo, sgn * y_centre, r), _TYRE_SEGMENTS)))
-            # The stub is coaxial with tyre and well: offset its vertices by half a tyre step
-            # so they never land on the radial fan edges of those discs (boolean slivers).
-            stub = _cylinder_y(0.18 * r, sgn * y_centre, sgn * (well_y_in - 0.12), (xo, r), _STUB_SEGMENTS, math.pi / _TYRE_SEGMENTS)
-            additions.append(_to_manifold(stub))
+    cutters, additions, well_y_in = _wheel_parts(p, x_shift)
     if p.body_type == "pickup":
         cutters.append(_pickup_bed_cutter(p, profile, x_shift, well_y_in))
 
