@@ -1,4 +1,4 @@
-"""Validation of a sweep dataset directory: the manifest, every shard, and every row.
+"""Validation of a dataset directory (sweeps or SDF samples): the manifest, every shard, and every row.
 
 :func:`validate_dataset` never raises on bad data; it returns a :class:`ValidationReport` listing
 :class:`Issue` objects, each tagged with the name of the check that found it. Check names are
@@ -34,6 +34,20 @@ stable strings (tests and renderers key on them):
 ``rows.pose_height``         ``height`` inside ``expectations["height"]``
 ``rows.one_side``            all sweeps of an instance on one side (azimuth in [0, 180] or [-180, 0])
 ``rows.sensor_origin``       ``sensor_origin[:2] == range * (cos az, sin az)``
+===========================  ========================================================================
+
+SDF sample sets (manifest kind ``sdf``, one row per mesh) get the manifest and shard checks above,
+``rows.duplicate`` (an instance in more than one row), ``rows.unknown_instance``,
+``rows.failed_instance``, ``rows.provenance``, ``rows.finite`` (``xyz`` and ``sdf``) and
+``rows.list_length`` (``num_samples == len(xyz) == len(sdf)``), and instead of the pose checks:
+
+===========================  ========================================================================
+``rows.missing``             every instance in ``sources`` has a row
+``rows.samples``             ``num_samples == expectations["samples_per_instance"]``
+``rows.xyz_bound``           ``xyz`` inside ``[-b, b]^3``, ``b = expectations["xyz_bound"]``
+``rows.sdf_bound``           ``|sdf| <= expectations["sdf_bound"]``
+``rows.sign_method``         ``sign_method == expectations["sign_method"]``
+``rows.inside_fraction``     share of ``sdf < 0`` inside ``expectations["inside_fraction"]`` (warning)
 ===========================  ========================================================================
 
 Shards are read column by column with pyarrow and checked with vectorised numpy, one shard in
@@ -103,6 +117,12 @@ CHECKS: tuple[str, ...] = (
     "rows.pose_height",
     "rows.one_side",
     "rows.sensor_origin",
+    "rows.missing",
+    "rows.samples",
+    "rows.xyz_bound",
+    "rows.sdf_bound",
+    "rows.sign_method",
+    "rows.inside_fraction",
 )
 """Every check name, in report order."""
 
@@ -115,6 +135,10 @@ MAX_ISSUES_PER_CHECK_AND_FILE = 20
 
 FINITE_COLUMNS = ("points", "sensor_origin", "azimuth_deg", "range", "height", "return_range")
 LIST_COLUMNS = ("points", "ring", "column", "return_range", "incidence_deg", "intensity")
+SDF_KIND = "sdf"
+"""Manifest kind of SDF sample sets (rows checked by :func:`_check_sdf_rows`)."""
+BOUND_TOLERANCE = 1e-6
+"""Slack on the ``xyz`` and ``sdf`` bounds of SDF samples (canonical units)."""
 
 
 @dataclass(frozen=True)
@@ -145,7 +169,9 @@ class ValidationReport:
     checks_run: list[str] = field(default_factory=list)
     """Names of the checks that were run (a check that found nothing still appears here)."""
     stats: dict[str, int] = field(default_factory=dict)
-    """Counters: ``shards``, ``rows``, ``instances``, ``points``, ``bytes``."""
+    """Counters: ``shards``, ``rows``, ``instances``, ``points`` (SDF sets: ``samples``), ``bytes``."""
+    kind: str | None = None
+    """The manifest's kind once read (``"sweeps"``, ``"sdf"``)."""
 
     @property
     def ok(self) -> bool:
@@ -184,10 +210,13 @@ class ValidationReport:
         n_err, n_warn = len(self.errors), len(self.warnings)
         verdict = "OK" if self.ok else "FAILED"
         s = self.stats
+        if self.kind == SDF_KIND:
+            what = f"{s.get('samples', 0)} SDF samples"
+        else:
+            what = f"{s.get('rows', 0)} sweeps, {s.get('points', 0)} points"
         return (
             f"{verdict}: {n_err} error(s), {n_warn} warning(s) in {self.out_dir} "
-            f"({s.get('shards', 0)} shards, {s.get('instances', 0)} instances, "
-            f"{s.get('rows', 0)} sweeps, {s.get('points', 0)} points)"
+            f"({s.get('shards', 0)} shards, {s.get('instances', 0)} instances, {what})"
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -268,6 +297,8 @@ class _InstanceAcc:
 
     sweeps: list[np.ndarray] = field(default_factory=list)
     files: list[str] = field(default_factory=list)
+    rows: int = 0
+    """Rows seen (SDF sets: must be 1)."""
     az_min: float = np.inf
     az_max: float = -np.inf
 
@@ -373,6 +404,57 @@ class _RowCtx:
         return " ".join(parts) if parts else f"row {i}"
 
 
+def _check_keys(inst_arr: pa.Array, info: ShardInfo, c: _Collector) -> np.ndarray:
+    """Compare a shard's distinct instance ids with the manifest; return them per row (object array)."""
+    rel = info.path
+    inst = np.asarray(inst_arr.to_numpy(zero_copy_only=False), dtype=object)
+    c.ran("shard.keys")
+    keys = [str(k) for k in pc.unique(inst_arr).to_pylist()]
+    if keys != list(info.keys):
+        missing = [k for k in info.keys if k not in set(keys)]
+        extra = [k for k in keys if k not in set(info.keys)]
+        detail = "distinct instance ids differ from the manifest"
+        if missing:
+            detail += f"; listed but absent: {missing[:5]}"
+        if extra:
+            detail += f"; present but not listed: {extra[:5]}"
+        if not missing and not extra:
+            detail += " (order of appearance differs)"
+        c.error("shard.keys", rel, detail)
+    return inst
+
+
+def _check_provenance(
+    read: Any, good: set[str], rel: str, iid: str, idx: np.ndarray, src: dict[str, Any], prov: dict[str, np.ndarray], c: _Collector
+) -> None:
+    """Rows ``idx`` of instance ``iid``: split / source / mesh / scale columns against its source record."""
+    c.ran("rows.provenance")
+    for name, values in prov.items():
+        if name not in src:
+            continue
+        want = src[name]
+        got = values[idx]
+        if name == "metres_per_unit":
+            ok = np.isclose(got, float(want), rtol=1e-6, atol=0.0)
+            if not ok.all():
+                c.error("rows.provenance", rel, f"instance {iid!r}: metres_per_unit {got[~ok][0]:.7g} != source {want}")
+        else:
+            mism = [v for v in dict.fromkeys(got.tolist()) if v != want]
+            if mism:
+                c.error("rows.provenance", rel, f"instance {iid!r}: {name} {mism[0]!r} != source {want!r}")
+
+
+def _provenance_columns(read: Any, good: set[str]) -> dict[str, np.ndarray]:
+    prov: dict[str, np.ndarray] = {}
+    for name in ("split", "source", "mesh_sha256", "metres_per_unit"):
+        if name in good:
+            arr = read(name)
+            prov[name] = (
+                _floats(arr) if name == "metres_per_unit" else np.asarray(arr.to_numpy(zero_copy_only=False), dtype=object)
+            )
+    return prov
+
+
 def _check_shard_rows(
     pf: pq.ParquetFile,
     info: ShardInfo,
@@ -393,21 +475,7 @@ def _check_shard_rows(
 
     inst = sweep = None
     if "instance_id" in good:
-        inst_arr = read("instance_id")
-        inst = np.asarray(inst_arr.to_numpy(zero_copy_only=False), dtype=object)
-        c.ran("shard.keys")
-        keys = [str(k) for k in pc.unique(inst_arr).to_pylist()]
-        if keys != list(info.keys):
-            missing = [k for k in info.keys if k not in set(keys)]
-            extra = [k for k in keys if k not in set(info.keys)]
-            detail = "distinct instance ids differ from the manifest"
-            if missing:
-                detail += f"; listed but absent: {missing[:5]}"
-            if extra:
-                detail += f"; present but not listed: {extra[:5]}"
-            if not missing and not extra:
-                detail += " (order of appearance differs)"
-            c.error("shard.keys", rel, detail)
+        inst = _check_keys(read("instance_id"), info, c)
     if "sweep_index" in good:
         sweep = np.asarray(read("sweep_index").to_numpy(zero_copy_only=False), dtype=np.int64)
     ctx = _RowCtx(rel, inst, sweep, n)
@@ -510,13 +578,7 @@ def _check_shard_rows(
     uniq, inverse = np.unique(inst, return_inverse=True)
     order = np.argsort(inverse, kind="stable")
     bounds = np.concatenate([[0], np.cumsum(np.bincount(inverse, minlength=len(uniq)))])
-    prov: dict[str, np.ndarray] = {}
-    for name in ("split", "source", "mesh_sha256", "metres_per_unit"):
-        if name in good:
-            arr = read(name)
-            prov[name] = (
-                _floats(arr) if name == "metres_per_unit" else np.asarray(arr.to_numpy(zero_copy_only=False), dtype=object)
-            )
+    prov = _provenance_columns(read, good)
     az = scal.get("azimuth_deg")
     for g, iid in enumerate(uniq):
         idx = order[bounds[g] : bounds[g + 1]]
@@ -532,21 +594,146 @@ def _check_shard_rows(
         src = sources.get(str(iid))
         if src is None:
             continue
-        c.ran("rows.provenance")
-        for name, values in prov.items():
-            if name not in src:
-                continue
-            want = src[name]
-            got = values[idx]
-            if name == "metres_per_unit":
-                ok = np.isclose(got, float(want), rtol=1e-6, atol=0.0)
-                if not ok.all():
-                    c.error("rows.provenance", rel, f"instance {iid!r}: metres_per_unit {got[~ok][0]:.7g} != source {want}")
-            else:
-                mism = [v for v in dict.fromkeys(got.tolist()) if v != want]
-                if mism:
-                    c.error("rows.provenance", rel, f"instance {iid!r}: {name} {mism[0]!r} != source {want!r}")
+        _check_provenance(read, good, rel, str(iid), idx, src, prov, c)
     return True
+
+
+def _check_sdf_rows(
+    pf: pq.ParquetFile,
+    info: ShardInfo,
+    good: set[str],
+    manifest: Manifest,
+    sources: dict[str, dict[str, Any]],
+    acc: dict[str, _InstanceAcc],
+    stats: dict[str, int],
+    c: _Collector,
+) -> bool:
+    """Row checks of one SDF shard (one row per mesh); return whether its instance ids could be read."""
+    rel = info.path
+    exp = manifest.expectations
+    n = pf.metadata.num_rows
+    stats["rows"] += n
+
+    def read(name: str) -> pa.Array:
+        return _one_array(pf.read(columns=[name]).column(0))
+
+    inst = _check_keys(read("instance_id"), info, c) if "instance_id" in good else None
+    ctx = _RowCtx(rel, inst, None, n)
+    num = None
+    if "num_samples" in good:
+        num = np.asarray(read("num_samples").to_numpy(zero_copy_only=False), dtype=np.int64)
+        stats["samples"] += int(num.sum())
+        want = exp.get("samples_per_instance")
+        if want is not None:
+            c.ran("rows.samples")
+            for i in np.flatnonzero(num != int(want)):
+                c.error("rows.samples", rel, f"{ctx.label(i)}: num_samples is {int(num[i])}, expected {int(want)}")
+    if "sign_method" in good and "sign_method" in exp:
+        c.ran("rows.sign_method")
+        methods = np.asarray(read("sign_method").to_numpy(zero_copy_only=False), dtype=object)
+        for i in np.flatnonzero(methods != exp["sign_method"]):
+            c.error("rows.sign_method", rel, f"{ctx.label(i)}: sign_method {methods[i]!r} != {exp['sign_method']!r}")
+
+    lengths: dict[str, np.ndarray] = {}
+    c.ran("rows.finite")
+    xyz_bound = exp.get("xyz_bound")
+    if "xyz" in good:
+        offsets, values = _list_offsets_values(read("xyz"))
+        lengths["xyz"] = np.diff(offsets)
+        coords = _vec3(values, np.float32)  # (total, 3)
+        bad = _segment_sum((~np.isfinite(coords)).sum(axis=1), offsets)
+        for i in np.flatnonzero(bad):
+            c.error("rows.finite", rel, f"{ctx.label(i)}: xyz has {int(bad[i])} non-finite value(s)")
+        if xyz_bound is not None:
+            c.ran("rows.xyz_bound")
+            b = float(xyz_bound)
+            outside = (np.abs(coords) > b + BOUND_TOLERANCE).any(axis=1)
+            n_out = _segment_sum(outside, offsets)
+            for i in np.flatnonzero(n_out):
+                seg = coords[offsets[i] : offsets[i + 1]]
+                seg_abs = np.where(np.isfinite(seg), np.abs(seg), 0.0)
+                j, axis = np.unravel_index(int(np.argmax(seg_abs)), seg_abs.shape)
+                c.error(
+                    "rows.xyz_bound",
+                    rel,
+                    f"{ctx.label(i)}: {int(n_out[i])} sample(s) outside [-{b:g}, {b:g}]^3; "
+                    f"worst {'xyz'[axis]}={seg[j, axis]:.6g} (sample {int(j)})",
+                )
+        del coords, values
+    if "sdf" in good:
+        offsets, values = _list_offsets_values(read("sdf"))
+        lengths["sdf"] = np.diff(offsets)
+        sdf = np.asarray(values.to_numpy(zero_copy_only=False), dtype=np.float32)
+        finite = np.isfinite(sdf)
+        bad = _segment_sum(~finite, offsets)
+        for i in np.flatnonzero(bad):
+            first = int(np.flatnonzero(~finite[offsets[i] : offsets[i + 1]])[0])
+            c.error("rows.finite", rel, f"{ctx.label(i)}: sdf has {int(bad[i])} non-finite value(s), first at sample {first}")
+        bound = exp.get("sdf_bound")
+        if bound is not None:
+            c.ran("rows.sdf_bound")
+            over = finite & (np.abs(sdf) > float(bound) + BOUND_TOLERANCE)
+            for i in np.flatnonzero(_segment_sum(over, offsets)):
+                seg = np.where(finite[offsets[i] : offsets[i + 1]], np.abs(sdf[offsets[i] : offsets[i + 1]]), 0.0)
+                c.error("rows.sdf_bound", rel, f"{ctx.label(i)}: |sdf| up to {seg.max():.6g} > bound {float(bound):g}")
+        frac_range = exp.get("inside_fraction")
+        if frac_range is not None:
+            c.ran("rows.inside_fraction")
+            lo, hi = (float(v) for v in frac_range)
+            inside = _segment_sum(finite & (sdf < 0), offsets)
+            count = np.maximum(np.diff(offsets), 1)
+            frac = inside / count
+            for i in np.flatnonzero((frac < lo) | (frac > hi)):
+                c.warning(
+                    "rows.inside_fraction",
+                    rel,
+                    f"{ctx.label(i)}: {frac[i]:.3f} of the samples are inside (sdf < 0), expected [{lo:g}, {hi:g}]; "
+                    "is the sign broken for this mesh?",
+                )
+        del sdf, values
+    if num is not None and lengths:
+        c.ran("rows.list_length")
+        for name, ln in lengths.items():
+            for i in np.flatnonzero(ln != num):
+                c.error("rows.list_length", rel, f"{ctx.label(i)}: {name} has {int(ln[i])} entries, num_samples is {int(num[i])}")
+    elif "xyz" in lengths and "sdf" in lengths:
+        c.ran("rows.list_length")
+        for i in np.flatnonzero(lengths["xyz"] != lengths["sdf"]):
+            c.error("rows.list_length", rel, f"{ctx.label(i)}: xyz has {int(lengths['xyz'][i])} entries, sdf {int(lengths['sdf'][i])}")
+
+    if inst is None:
+        return False
+    prov = _provenance_columns(read, good)
+    for i, iid in enumerate(inst):
+        a = acc.setdefault(str(iid), _InstanceAcc())
+        a.rows += 1
+        a.files.append(rel)
+        src = sources.get(str(iid))
+        if src is not None:
+            _check_provenance(read, good, rel, str(iid), np.array([i]), src, prov, c)
+    return True
+
+
+def _finish_sdf_instances(
+    manifest: Manifest,
+    sources: dict[str, dict[str, Any]],
+    failed: set[str],
+    acc: dict[str, _InstanceAcc],
+    unchecked: set[str],
+    c: _Collector,
+) -> None:
+    c.ran("rows.duplicate", "rows.unknown_instance", "rows.failed_instance", "rows.missing")
+    for iid, a in acc.items():
+        if iid not in sources:
+            c.error("rows.unknown_instance", None, f"instance {iid!r} has rows but is not listed in sources")
+        if iid in failed:
+            c.warning("rows.failed_instance", None, f"instance {iid!r} is listed in failures but has rows")
+        if a.rows > 1:
+            c.error("rows.duplicate", None, f"instance {iid!r} has {a.rows} rows, expected one (in {sorted(set(a.files))})")
+    expected = list(sources) if manifest.status == STATUS_COMPLETE else [i for i in sources if i in acc]
+    for iid in expected:
+        if iid not in failed and iid not in unchecked and iid not in acc:
+            c.error("rows.missing", None, f"instance {iid!r} is listed in sources but has no row")
 
 
 def _finish_instances(
@@ -612,19 +799,22 @@ def _finish_instances(
 
 def _check_totals(manifest: Manifest, stats: dict[str, int], c: _Collector) -> None:
     c.ran("manifest.totals")
-    want = {
-        "instances": stats["instances"],
-        "sweeps": stats["rows"],
-        "points": stats["points"],
-        "failures": len(manifest.failures),
-    }
+    if manifest.kind == SDF_KIND:
+        want = {"instances": stats["instances"], "samples": stats["samples"], "failures": len(manifest.failures)}
+    else:
+        want = {
+            "instances": stats["instances"],
+            "sweeps": stats["rows"],
+            "points": stats["points"],
+            "failures": len(manifest.failures),
+        }
     for key, got in want.items():
         if key in manifest.totals and manifest.totals[key] != got:
             c.warning("manifest.totals", MANIFEST_NAME, f"totals.{key} is {manifest.totals[key]}, the data has {got}")
 
 
 def validate_dataset(out_dir: str | os.PathLike[str]) -> ValidationReport:
-    """Validate a sweep dataset directory (manifest + shards); never raises on bad data.
+    """Validate a dataset directory (manifest + sweep or SDF shards); never raises on bad data.
 
     Args:
         out_dir: Directory holding ``manifest.json`` and the Parquet shards it lists.
@@ -651,6 +841,12 @@ def validate_dataset(out_dir: str | os.PathLike[str]) -> ValidationReport:
         c.error("manifest.parse", MANIFEST_NAME, str(exc))
         c.finish()
         return report
+    report.kind = manifest.kind
+    is_sdf = manifest.kind == SDF_KIND
+    if is_sdf:
+        del stats["points"]
+        stats["samples"] = 0
+        stats["bytes"] = stats.pop("bytes")  # keep the documented order
 
     c.ran("manifest.status")
     if manifest.status != STATUS_COMPLETE:
@@ -725,9 +921,13 @@ def validate_dataset(out_dir: str | os.PathLike[str]) -> ValidationReport:
                 continue
             _check_metadata(pf, manifest, kind, info, c)
             good = _check_schema(pf.schema_arrow, kind, rel, c)
-            keys_ok = _check_shard_rows(pf, info, good, manifest, sources, acc, stats, c)
-            if not keys_ok or "sweep_index" not in good:
-                unchecked.update(info.keys)
+            if is_sdf:
+                if not _check_sdf_rows(pf, info, good, manifest, sources, acc, stats, c):
+                    unchecked.update(info.keys)
+            else:
+                keys_ok = _check_shard_rows(pf, info, good, manifest, sources, acc, stats, c)
+                if not keys_ok or "sweep_index" not in good:
+                    unchecked.update(info.keys)
         except Exception as exc:  # noqa: BLE001 - corrupt pages surface while reading columns
             c.error("shard.readable", rel, f"reading failed: {type(exc).__name__}: {exc}")
             unchecked.update(info.keys)
@@ -744,7 +944,7 @@ def validate_dataset(out_dir: str | os.PathLike[str]) -> ValidationReport:
 
     stats["instances"] = len(acc)
     if kind is not None:
-        _finish_instances(manifest, sources, failed, acc, unchecked, c)
+        (_finish_sdf_instances if is_sdf else _finish_instances)(manifest, sources, failed, acc, unchecked, c)
         if manifest.status == STATUS_COMPLETE and not unchecked and all_read:
             _check_totals(manifest, stats, c)
     c.finish()

@@ -121,6 +121,75 @@ def render(
 
 
 @app.command()
+def sdf(
+    out: Annotated[Path, typer.Option("--out", help="Output folder for SDF shards and manifest.json.")],
+    meshes: MeshesOpt = "procedural:24",
+    samples: Annotated[int, typer.Option(help="SDF samples per mesh (DeepSDF's reference: about 500000).")] = 250_000,
+    seed: Annotated[int, typer.Option(help="Global seed (per-mesh samples depend on seed and instance id only).")] = 0,
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 1,
+    sign: Annotated[str, typer.Option(help="Sign method: winding (robust, any mesh) or parity (watertight meshes only).")] = "winding",
+    distance: Annotated[str, typer.Option(help="Distance back end: igl (exact, float64) or open3d (float32, faster).")] = "igl",
+    dataset: Annotated[Optional[str], typer.Option(help="Dataset definition (name or .toml) assigning splits by instance id.")] = None,
+    forward: ForwardOpt = None,
+    up: UpOpt = None,
+    real_length: RealLengthOpt = 4.5,
+    max_rows: Annotated[int, typer.Option(help="Roll over to a new shard after this many meshes.")] = 64,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete the output folder first.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+) -> None:
+    """Write DeepSDF training samples (points and signed distances) of normalised meshes (resumes)."""
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from pcgen.job import JobError
+    from pcgen.meshes.sources import MeshError, resolve_meshes
+    from pcgen.sdf import SamplingConfig, SdfConfig, sdf_dataset
+
+    try:
+        config = SdfConfig(sampling=SamplingConfig(num_samples=samples), sign=sign, distance=distance, seed=seed)
+        items = resolve_meshes(meshes, _axes(forward, up), real_length)
+    except (MeshError, ValueError) as exc:
+        _fail(str(exc))
+    splits = None
+    if dataset is not None:
+        from data_manifests import assign_split, load_dataset_definition
+
+        try:
+            definition = load_dataset_definition(dataset)
+        except (ValueError, FileNotFoundError, KeyError) as exc:
+            _fail(str(exc))
+        splits = {it.instance_id: assign_split(it.instance_id, definition) for it in items}
+    columns = [TextColumn("[bold]sdf"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[iid]}"), TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, console=console, transient=False) as progress:
+        task = progress.add_task("sdf", total=len(items), iid="")
+
+        def on_progress(done: int, total: int, iid: str) -> None:
+            progress.update(task, completed=done, iid=iid)
+
+        try:
+            summary = sdf_dataset(
+                items, config, out, workers=workers, splits=splits, max_rows=max_rows, overwrite=overwrite, on_progress=on_progress
+            )
+        except JobError as exc:
+            _fail(str(exc))
+    if summary.already_complete:
+        console.print(f"{out}: already complete (same config); nothing to do")
+    table = Table(title=f"pcgen sdf -> {out}", show_header=False)
+    per_mesh = summary.seconds / max(summary.instances - summary.resumed_instances, 1)
+    for key, value in [
+        ("sign / distance", f"{sign} / {distance}"),
+        ("instances", summary.instances),
+        ("resumed from earlier run", summary.resumed_instances),
+        ("samples", summary.samples),
+        ("inside fraction", f"{summary.inside_fraction:.3f}"),
+        ("failures", len(summary.failures)),
+        ("seconds", f"{summary.seconds:.2f} ({per_mesh:.2f} per mesh)"),
+    ]:
+        table.add_row(key, str(value))
+    console.print(table)
+    for f in summary.failures[:20]:
+        console.print(f"[yellow]failed[/] {f['instance_id']}: {f['reason']}")
+
+
+@app.command()
 def validate(
     out: Annotated[Path, typer.Argument(help="A folder written by pcgen render.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,

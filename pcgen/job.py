@@ -1,10 +1,20 @@
-"""The render batch job: many vehicles -> sweep shards + manifest, with workers and resume.
+"""Batch jobs over mesh instances: a generic runner (shards, manifest, workers, resume) and the render job.
 
-Vehicles are rendered in instance-id order (by worker processes when ``workers > 1``) and written
-by the parent process in that same order, so shard content and layout do not depend on the number
-of workers. The manifest is rewritten atomically (status ``in_progress``) after every shard, so an
-interrupted run resumes from its complete, checksummed shards and yields the same bytes as an
-uninterrupted one. A vehicle that fails is recorded in the manifest with its reason and skipped.
+:func:`run_instance_job` turns a list of :class:`~pcgen.meshes.sources.MeshItem` into Parquet shards
+of one :class:`~data_manifests.ShardKind` plus ``manifest.json``, given an :class:`InstanceJob`
+that says how one instance becomes one group of rows. Every job built on it (``pcgen render``,
+``pcgen sdf``) gets the same guarantees:
+
+- Instances are processed in instance-id order (by worker processes when ``workers > 1``) and
+  written by the parent process in that same order, so shard content and layout do not depend on
+  the number of workers.
+- The manifest (with the hash of the resolved job config) is rewritten atomically (status
+  ``in_progress``) after every shard, so an interrupted run resumes from its complete, checksummed
+  shards and yields the same bytes as an uninterrupted one; a different config in the same folder
+  is refused.
+- An instance that fails is recorded in the manifest with its reason and skipped.
+
+:func:`render_dataset` is the render job (LiDAR sweeps, :data:`~data_manifests.SWEEPS` shards).
 """
 
 from __future__ import annotations
@@ -16,15 +26,18 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
 from data_manifests import (
+    DEFAULT_ROW_GROUP_SIZE,
     MANIFEST_NAME,
     SWEEPS,
     Manifest,
     ShardInfo,
+    ShardKind,
     ShardWriter,
     config_hash,
     recover_shards,
@@ -32,75 +45,114 @@ from data_manifests import (
 from pcgen import __version__
 from pcgen.meshes.sources import MeshError, MeshItem, load_mesh
 from pcgen.raycast import check_backend
-from pcgen.render import RenderConfig, sweeps_to_table, render_mesh
+from pcgen.render import RenderConfig, render_mesh, sweeps_to_table
 
-__all__ = ["JobError", "RenderSummary", "render_dataset", "points_bound"]
+__all__ = [
+    "JobError",
+    "InstanceJob",
+    "JobSummary",
+    "ProcessFn",
+    "run_instance_job",
+    "source_record",
+    "RenderSummary",
+    "render_dataset",
+    "points_bound",
+]
 
 log = logging.getLogger(__name__)
+
+ProcessFn = Callable[[MeshItem, Any, str], tuple[pa.Table, dict]]
+"""``process(item, payload, split) -> (rows of the instance, source record)``; raises on failure.
+
+Must be a module-level function (worker processes are spawned and receive it by reference)."""
 
 
 class JobError(RuntimeError):
     """The job cannot start (e.g. the output folder holds a different job)."""
 
 
+@dataclass(frozen=True)
+class InstanceJob:
+    """What a per-instance batch job does; :func:`run_instance_job` does the rest."""
+
+    kind: ShardKind
+    """Shard kind of every row group written (its schema, name prefix and version)."""
+    section: str
+    """Key of ``config`` in the manifest's job config, e.g. ``"render"`` or ``"sdf"``."""
+    config: dict
+    """JSON-ready resolved config of one instance's processing (hashed with the rest of the job)."""
+    process: ProcessFn
+    """Turns one instance into its rows and source record (module-level, picklable)."""
+    payload: Any
+    """Passed to ``process`` as is (picklable; usually the frozen config dataclass)."""
+    expectations: Callable[[list[dict]], dict] = lambda sources: {}
+    """Manifest ``expectations`` from the final source records (what validation checks rows against)."""
+    totals: Callable[[Path, Manifest], dict] = lambda out, manifest: {}
+    """Counters of the finished data set beyond ``instances``/``failures``/``seconds`` (e.g. ``points``)."""
+    row_group_size: int | None = DEFAULT_ROW_GROUP_SIZE
+    """Parquet row-group size in rows."""
+
+
 @dataclass
-class RenderSummary:
-    """What the job did; printed by the CLI."""
+class JobSummary:
+    """What a job did (all of it, including instances kept from an earlier, interrupted run)."""
 
     out_dir: Path
+    """The output folder."""
     instances: int = 0
-    """Vehicles written (including those kept from an earlier, interrupted run)."""
-    sweeps: int = 0
-    points: int = 0
+    """Instances written."""
     failures: list[dict] = field(default_factory=list)
+    """``{"instance_id", "source", "reason"}`` of every instance that failed."""
     seconds: float = 0.0
+    """Wall time of this call."""
     resumed_instances: int = 0
-    """Vehicles found complete in shards of an earlier run and not rendered again."""
+    """Instances found complete in shards of an earlier run and not processed again."""
     already_complete: bool = False
+    """The folder already held the complete output of the same job; nothing was done."""
+    totals: dict = field(default_factory=dict)
+    """The manifest's ``totals``."""
 
 
-def points_bound(config: RenderConfig, min_metres_per_unit: float) -> float:
-    """Half-size of the box every point must lie in: the unit cube plus 6 sigma of range noise."""
-    lidar = config.effective_lidar
-    return 1.0 + 6.0 * lidar.range_noise_m / max(min_metres_per_unit, 1e-9) + 0.01
+def source_record(loaded: Any, split: str) -> dict:
+    """The manifest ``sources`` entry of one loaded mesh (:class:`~pcgen.meshes.sources.LoadedMesh`)."""
+    item = loaded.item
+    return {
+        "instance_id": item.instance_id,
+        "source": item.source,
+        "mesh_sha256": loaded.sha256,
+        "metres_per_unit": loaded.mesh.metres_per_unit,
+        "split": split,
+        "axes": f"{item.axes.forward},{item.axes.up}",
+        "real_length_m": 2.0 * loaded.mesh.metres_per_unit,
+    }
 
 
-def _render_one(task: tuple[MeshItem, RenderConfig, str]) -> tuple[str, pa.Table | None, dict | None, dict | None]:
+def _run_one(task: tuple[ProcessFn, MeshItem, Any, str]) -> tuple[str, pa.Table | None, dict | None, dict | None]:
     """Worker: (instance id, table or None, source record, failure or None)."""
-    item, config, split = task
+    process, item, payload, split = task
     try:
-        loaded = load_mesh(item)
-        table = sweeps_to_table(loaded, render_mesh(loaded, config), config, split)
-        source = {
-            "instance_id": item.instance_id,
-            "source": item.source,
-            "mesh_sha256": loaded.sha256,
-            "metres_per_unit": loaded.mesh.metres_per_unit,
-            "split": split,
-            "axes": f"{item.axes.forward},{item.axes.up}",
-            "real_length_m": 2.0 * loaded.mesh.metres_per_unit,
-        }
+        table, source = process(item, payload, split)
         return item.instance_id, table, source, None
     except MeshError as exc:
         return item.instance_id, None, None, {"instance_id": item.instance_id, "source": item.source, "reason": str(exc)}
     except Exception as exc:  # a batch job records every failure and goes on
-        log.exception("rendering %s failed", item.instance_id)
+        log.exception("processing %s failed", item.instance_id)
         reason = f"{type(exc).__name__}: {exc}"
         return item.instance_id, None, None, {"instance_id": item.instance_id, "source": item.source, "reason": reason}
 
 
 def _results(tasks: list, workers: int) -> Iterator[tuple]:
     if workers <= 1 or len(tasks) <= 1:
-        yield from map(_render_one, tasks)
+        yield from map(_run_one, tasks)
         return
-    ctx = mp.get_context("spawn")  # embree and open3d hold threads; never fork them
+    ctx = mp.get_context("spawn")  # embree, open3d and libigl hold threads; never fork them
     with ctx.Pool(processes=workers) as pool:
-        yield from pool.imap(_render_one, tasks, chunksize=1)
+        yield from pool.imap(_run_one, tasks, chunksize=1)
 
 
-def render_dataset(
+def run_instance_job(
     items: list[MeshItem],
-    config: RenderConfig,
+    job: InstanceJob,
     out_dir: str | Path,
     *,
     workers: int = 1,
@@ -110,17 +162,15 @@ def render_dataset(
     overwrite: bool = False,
     on_progress: Callable[[int, int, str], None] | None = None,
     job_extra: dict | None = None,
-) -> RenderSummary:
-    """Render ``items`` into sweep shards under ``out_dir``; resumes an interrupted run.
+) -> JobSummary:
+    """Process ``items`` into shards of ``job.kind`` under ``out_dir``; resumes an interrupted run.
 
-    ``splits`` maps instance id to split name (default ``"all"``). ``on_progress(done, total,
-    instance_id)`` is called after each vehicle. Returns a :class:`RenderSummary`.
+    ``splits`` maps instance id to split name (default ``"all"``). Shards roll over at
+    ``max_rows`` rows or ``max_bytes`` Arrow bytes, only between instances. ``on_progress(done,
+    total, instance_id)`` is called after each instance. ``job_extra`` is merged into the hashed
+    job config. Raises :class:`JobError` when the job cannot start.
     """
     start = time.perf_counter()
-    try:
-        check_backend(config.backend)
-    except (ImportError, ValueError) as exc:
-        raise JobError(f"ray-casting back end {config.backend!r} is not usable here: {exc}") from exc
     out = Path(out_dir)
     items = sorted(items, key=lambda it: it.instance_id)
     ids = [it.instance_id for it in items]
@@ -129,7 +179,7 @@ def render_dataset(
         raise JobError(f"duplicate instance ids: {dupes[:5]}")
     splits = splits or {}
     job_config = {
-        "render": config.to_dict(),
+        job.section: job.config,
         "instances": ids,
         "sources": [it.source for it in items],
         "splits": {i: splits.get(i, "all") for i in ids},
@@ -143,7 +193,7 @@ def render_dataset(
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
 
-    summary = RenderSummary(out_dir=out)
+    summary = JobSummary(out_dir=out)
     kept: list[ShardInfo] = []
     sources: list[dict] = []
     failures: list[dict] = []
@@ -164,7 +214,7 @@ def render_dataset(
         sources = [s for s in manifest.sources if s["instance_id"] in done]
         failures = list(manifest.failures)
         summary.resumed_instances = len(done)
-        log.info("resuming %s: %d complete shards, %d vehicles kept", out, len(kept), len(done))
+        log.info("resuming %s: %d complete shards, %d instances kept", out, len(kept), len(done))
     else:
         # Nothing else may be in the way: stray shards from an unknown job would be mistaken.
         strays = sorted(p.name for p in out.glob("*.parquet"))
@@ -175,8 +225,8 @@ def render_dataset(
     todo = [it for it in items if it.instance_id not in skip]
 
     manifest = Manifest(
-        kind=SWEEPS.name,
-        schema_version=SWEEPS.version,
+        kind=job.kind.name,
+        schema_version=job.kind.version,
         status="in_progress",
         created_by=f"pcgen {__version__}",
         config=job_config,
@@ -197,9 +247,17 @@ def render_dataset(
         manifest.write(manifest_path)
 
     manifest.write(manifest_path)
-    tasks = [(it, config, splits.get(it.instance_id, "all")) for it in items if it.instance_id not in skip]
+    tasks = [(job.process, it, job.payload, splits.get(it.instance_id, "all")) for it in todo]
     done_count = len(items) - len(todo)
-    with ShardWriter(out, SWEEPS, start_index=len(kept), max_rows=max_rows, max_bytes=max_bytes, on_close=commit) as writer:
+    with ShardWriter(
+        out,
+        job.kind,
+        start_index=len(kept),
+        max_rows=max_rows,
+        max_bytes=max_bytes,
+        on_close=commit,
+        row_group_size=job.row_group_size,
+    ) as writer:
         for iid, table, source, failure in _results(tasks, workers):
             if failure is not None:
                 log.warning("skipping %s: %s", iid, failure["reason"])
@@ -211,41 +269,132 @@ def render_dataset(
             if on_progress is not None:
                 on_progress(done_count, len(items), iid)
 
-    mpus = [s["metres_per_unit"] for s in manifest.sources]
-    manifest.expectations = {
-        "sweeps_per_instance": config.poses.sweeps,
-        "range": [config.poses.range_min, config.poses.range_max],
-        "height": [config.poses.height_min, config.poses.height_max],
-        "one_side": True,
-        "points_bound": points_bound(config, min(mpus) if mpus else 1.0),
-    }
+    manifest.expectations = job.expectations(list(manifest.sources))
     manifest.status = "complete"
-    manifest.totals = _totals(out, manifest, time.perf_counter() - start)
+    manifest.totals = {
+        "instances": len(manifest.sources),
+        **job.totals(out, manifest),
+        "failures": len(manifest.failures),
+        "seconds": round(time.perf_counter() - start, 3),
+    }
     manifest.write(manifest_path)
     _fill_summary(summary, manifest)
     summary.seconds = time.perf_counter() - start
     return summary
 
 
-def _totals(out: Path, manifest: Manifest, seconds: float) -> dict:
+def _fill_summary(summary: JobSummary, manifest: Manifest) -> None:
+    summary.instances = int(manifest.totals.get("instances", 0))
+    summary.failures = list(manifest.failures)
+    summary.totals = dict(manifest.totals)
+
+
+def sum_int_column(out: Path, manifest: Manifest, column: str) -> int:
+    """Sum of an integer column over every shard listed in ``manifest`` (read one column at a time)."""
     import pyarrow.parquet as pq
 
-    points = 0
+    total = 0
     for s in manifest.shards:
-        col = pq.read_table(out / s.path, columns=["num_points"]).column("num_points")
-        points += int(np.sum(col.to_numpy()))
-    return {
-        "instances": len(manifest.sources),
-        "sweeps": sum(s.rows for s in manifest.shards),
-        "points": points,
-        "failures": len(manifest.failures),
-        "seconds": round(seconds, 3),
-    }
+        col = pq.read_table(out / s.path, columns=[column]).column(column)
+        total += int(np.sum(col.to_numpy()))
+    return total
 
 
-def _fill_summary(summary: RenderSummary, manifest: Manifest) -> None:
-    totals = manifest.totals
-    summary.instances = int(totals.get("instances", 0))
-    summary.sweeps = int(totals.get("sweeps", 0))
-    summary.points = int(totals.get("points", 0))
-    summary.failures = list(manifest.failures)
+# -- the render job -------------------------------------------------------------------------------
+@dataclass
+class RenderSummary:
+    """What the render job did; printed by the CLI."""
+
+    out_dir: Path
+    instances: int = 0
+    """Vehicles written (including those kept from an earlier, interrupted run)."""
+    sweeps: int = 0
+    points: int = 0
+    failures: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+    resumed_instances: int = 0
+    """Vehicles found complete in shards of an earlier run and not rendered again."""
+    already_complete: bool = False
+
+
+def points_bound(config: RenderConfig, min_metres_per_unit: float) -> float:
+    """Half-size of the box every point must lie in: the unit cube plus 6 sigma of range noise."""
+    lidar = config.effective_lidar
+    return 1.0 + 6.0 * lidar.range_noise_m / max(min_metres_per_unit, 1e-9) + 0.01
+
+
+def _render_instance(item: MeshItem, config: RenderConfig, split: str) -> tuple[pa.Table, dict]:
+    loaded = load_mesh(item)
+    table = sweeps_to_table(loaded, render_mesh(loaded, config), config, split)
+    return table, source_record(loaded, split)
+
+
+def _render_job(config: RenderConfig) -> InstanceJob:
+    def expectations(sources: list[dict]) -> dict:
+        mpus = [s["metres_per_unit"] for s in sources]
+        return {
+            "sweeps_per_instance": config.poses.sweeps,
+            "range": [config.poses.range_min, config.poses.range_max],
+            "height": [config.poses.height_min, config.poses.height_max],
+            "one_side": True,
+            "points_bound": points_bound(config, min(mpus) if mpus else 1.0),
+        }
+
+    def totals(out: Path, manifest: Manifest) -> dict:
+        return {"sweeps": sum(s.rows for s in manifest.shards), "points": sum_int_column(out, manifest, "num_points")}
+
+    return InstanceJob(
+        kind=SWEEPS,
+        section="render",
+        config=config.to_dict(),
+        process=_render_instance,
+        payload=config,
+        expectations=expectations,
+        totals=totals,
+    )
+
+
+def render_dataset(
+    items: list[MeshItem],
+    config: RenderConfig,
+    out_dir: str | Path,
+    *,
+    workers: int = 1,
+    splits: dict[str, str] | None = None,
+    max_rows: int = 1200,
+    max_bytes: int = 128 * 2**20,
+    overwrite: bool = False,
+    on_progress: Callable[[int, int, str], None] | None = None,
+    job_extra: dict | None = None,
+) -> RenderSummary:
+    """Render ``items`` into sweep shards under ``out_dir``; resumes an interrupted run.
+
+    ``splits`` maps instance id to split name (default ``"all"``). ``on_progress(done, total,
+    instance_id)`` is called after each vehicle. Returns a :class:`RenderSummary`.
+    """
+    try:
+        check_backend(config.backend)
+    except (ImportError, ValueError) as exc:
+        raise JobError(f"ray-casting back end {config.backend!r} is not usable here: {exc}") from exc
+    s = run_instance_job(
+        items,
+        _render_job(config),
+        out_dir,
+        workers=workers,
+        splits=splits,
+        max_rows=max_rows,
+        max_bytes=max_bytes,
+        overwrite=overwrite,
+        on_progress=on_progress,
+        job_extra=job_extra,
+    )
+    return RenderSummary(
+        out_dir=s.out_dir,
+        instances=s.instances,
+        sweeps=int(s.totals.get("sweeps", 0)),
+        points=int(s.totals.get("points", 0)),
+        failures=s.failures,
+        seconds=s.seconds,
+        resumed_instances=s.resumed_instances,
+        already_complete=s.already_complete,
+    )

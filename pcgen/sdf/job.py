@@ -1,0 +1,142 @@
+"""The SDF batch job: many meshes -> SDF sample shards + manifest (``pcgen sdf``).
+
+Built on :func:`pcgen.job.run_instance_job`, so it has the render job's guarantees: instance-id
+order, the same bytes for any worker count, atomic shards and manifest, resume of an interrupted
+run, failures recorded and skipped, a different config in the same folder refused. One row per
+mesh (:data:`~data_manifests.SDF_SAMPLES`), one Parquet row group per mesh so a loader can read
+one mesh without the rest of its shard.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from data_manifests import SDF_SAMPLES, Manifest
+from pcgen.job import InstanceJob, run_instance_job, source_record, sum_int_column
+from pcgen.meshes.sources import MeshError, MeshItem, load_mesh
+from pcgen.sdf.samples import SdfConfig, compute_sdf_samples, sdf_bound, sdf_to_table
+
+__all__ = ["INSIDE_FRACTION_RANGE", "SdfSummary", "sdf_dataset"]
+
+INSIDE_FRACTION_RANGE = (0.02, 0.8)
+"""Plausible share of negative samples per mesh; outside it the validator warns (a sign failure
+makes it 0 or close to 1). Procedural cars measure about 0.43-0.46 with the default sampling."""
+
+DEFAULT_MAX_ROWS = 64
+"""Meshes per shard (about 4 MB each at 250k samples; ``max_bytes`` usually closes a shard first)."""
+
+
+@dataclass
+class SdfSummary:
+    """What the SDF job did; printed by the CLI."""
+
+    out_dir: Path
+    """The output folder."""
+    instances: int = 0
+    """Meshes written (including those kept from an earlier, interrupted run)."""
+    samples: int = 0
+    """Samples written."""
+    inside_fraction: float = 0.0
+    """Share of all samples with negative SDF."""
+    failures: list[dict] = field(default_factory=list)
+    """``{"instance_id", "source", "reason"}`` of every mesh that failed."""
+    seconds: float = 0.0
+    """Wall time of this call."""
+    resumed_instances: int = 0
+    """Meshes found complete in shards of an earlier run and not sampled again."""
+    already_complete: bool = False
+    """The folder already held the complete output of the same job."""
+
+
+def _sdf_instance(item: MeshItem, config: SdfConfig, split: str) -> tuple[pa.Table, dict]:
+    loaded = load_mesh(item)
+    try:
+        samples = compute_sdf_samples(loaded.mesh, item.instance_id, config)
+    except ValueError as exc:  # e.g. no triangle with a non-zero area
+        raise MeshError(f"{item.source}: cannot sample the SDF: {exc}") from exc
+    return sdf_to_table(loaded, samples, config, split), source_record(loaded, split)
+
+
+def _inside_count(out: Path, manifest: Manifest) -> int:
+    import pyarrow.parquet as pq
+
+    total = 0
+    for s in manifest.shards:
+        pf = pq.ParquetFile(out / s.path)
+        for g in range(pf.num_row_groups):  # one mesh at a time
+            values = pf.read_row_group(g, columns=["sdf"]).column("sdf").combine_chunks().values
+            total += int(np.count_nonzero(values.to_numpy(zero_copy_only=False) < 0))
+    return total
+
+
+def _sdf_job(config: SdfConfig) -> InstanceJob:
+    def expectations(sources: list[dict]) -> dict:
+        return {
+            "samples_per_instance": config.sampling.num_samples,
+            "xyz_bound": config.sampling.bound,
+            "sdf_bound": sdf_bound(config.sampling),
+            "inside_fraction": list(INSIDE_FRACTION_RANGE),
+            "sign_method": config.sign,
+        }
+
+    def totals(out: Path, manifest: Manifest) -> dict:
+        samples = sum_int_column(out, manifest, "num_samples")
+        inside = _inside_count(out, manifest)
+        return {"samples": samples, "inside_fraction": round(inside / samples, 6) if samples else 0.0}
+
+    return InstanceJob(
+        kind=SDF_SAMPLES,
+        section="sdf",
+        config=config.to_dict(),
+        process=_sdf_instance,
+        payload=config,
+        expectations=expectations,
+        totals=totals,
+        row_group_size=1,
+    )
+
+
+def sdf_dataset(
+    items: list[MeshItem],
+    config: SdfConfig,
+    out_dir: str | Path,
+    *,
+    workers: int = 1,
+    splits: dict[str, str] | None = None,
+    max_rows: int = DEFAULT_MAX_ROWS,
+    max_bytes: int = 128 * 2**20,
+    overwrite: bool = False,
+    on_progress: Callable[[int, int, str], None] | None = None,
+) -> SdfSummary:
+    """Write SDF samples of ``items`` as shards under ``out_dir``; resumes an interrupted run.
+
+    ``splits`` maps instance id to split name (default ``"all"``). ``on_progress(done, total,
+    instance_id)`` is called after each mesh. Raises :class:`pcgen.job.JobError` when the job
+    cannot start.
+    """
+    s = run_instance_job(
+        items,
+        _sdf_job(config),
+        out_dir,
+        workers=workers,
+        splits=splits,
+        max_rows=max_rows,
+        max_bytes=max_bytes,
+        overwrite=overwrite,
+        on_progress=on_progress,
+    )
+    return SdfSummary(
+        out_dir=s.out_dir,
+        instances=s.instances,
+        samples=int(s.totals.get("samples", 0)),
+        inside_fraction=float(s.totals.get("inside_fraction", 0.0)),
+        failures=s.failures,
+        seconds=s.seconds,
+        resumed_instances=s.resumed_instances,
+        already_complete=s.already_complete,
+    )
