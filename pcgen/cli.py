@@ -191,10 +191,10 @@ def sdf(
 
 @app.command()
 def validate(
-    out: Annotated[Path, typer.Argument(help="A folder written by pcgen render.")],
+    out: Annotated[Path, typer.Argument(help="A folder written by pcgen render or pcgen sdf.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
 ) -> None:
-    """Validate a sweep data set: schema, checksums, counts, keys, values, bounds, poses."""
+    """Validate a sweep or SDF data set: schema, checksums, counts, keys, values, bounds, poses."""
     from data_manifests import validate_dataset
 
     report = validate_dataset(out)
