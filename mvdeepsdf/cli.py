@@ -26,6 +26,220 @@ def info(
     typer.echo(f"torch {torch.__version__}; device {chosen}; threads {torch.get_num_threads()}")
 
 
+@app.command()
+def mesh(
+    latents: Annotated[str, typer.Option(help="Latents shard (.parquet) or latents folder (manifest.json + shards).")],
+    decoder: Annotated[str, typer.Option(help="Decoder run folder (holds decoder.pt).")],
+    out: Annotated[str, typer.Option(help="Output folder: one mesh per row, plus meshing.json.")],
+    resolution: Annotated[int, typer.Option(help="Grid points per axis over [-bound, bound]^3.")] = 256,
+    file_format: Annotated[str, typer.Option("--format", help="Mesh file format: ply or obj.")] = "ply",
+    dense: Annotated[bool, typer.Option("--dense", help="Evaluate the whole grid (slow reference) instead of coarse-to-fine.")] = False,
+    instance: Annotated[list[str] | None, typer.Option(help="Mesh only this instance id (repeatable).")] = None,
+    kind: Annotated[list[str] | None, typer.Option(help="Mesh only rows of this latent kind (repeatable).")] = None,
+    bound: Annotated[float, typer.Option(help="Half-size of the grid cube, canonical units.")] = 1.05,
+    coarse_factor: Annotated[int, typer.Option(help="Coarse lattice spacing in grid steps (coarse-to-fine).")] = 4,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+) -> None:
+    """Mesh latent codes with a trained decoder: <instance_id>.ply (or <instance_id>_sweep<k>.ply) per row."""
+    import contextlib
+    import logging
+    import sys
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from mvdeepsdf.mesh_job import MeshJobConfig, MeshJobError, mesh_latents
+    from mvdeepsdf.meshing import MeshingConfig
+    from mvdeepsdf.runs import RunError
+
+    try:
+        config = MeshJobConfig(
+            meshing=MeshingConfig(resolution=resolution, bound=bound, coarse_factor=coarse_factor),
+            file_format=file_format.lower(),
+            dense=dense,
+            instances=tuple(instance or ()),
+            kinds=tuple(kind or ()),
+            device=device,
+        )
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    with contextlib.ExitStack() as stack:
+        bar = None
+
+        def progress(done: int, total: int, name: str) -> None:
+            nonlocal bar
+            if bar is None:
+                bar = stack.enter_context(typer.progressbar(length=total, label="meshing", show_pos=True, file=sys.stderr))
+            bar.update(1)
+
+        try:
+            records = mesh_latents(latents, decoder, out, config, progress=progress)
+        except (MeshJobError, RunError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
+    empty = [r for r in records if r.file is None]
+    evals = sum(r.evaluations for r in records)
+    typer.echo(f"wrote {len(records) - len(empty)} meshes to {out} ({evals} decoder evaluations)")
+    if empty:
+        for r in empty:
+            typer.echo(f"no surface for {r.instance_id} (sweep {r.sweep_index}): {r.message}", err=True)
+        raise typer.Exit(1)
+
+
+@app.command("fit-latents")
+def fit_latents_cmd(
+    sweeps: Annotated[str, typer.Option(help="Sweep data set folder (written by `pcgen render`).")],
+    decoder: Annotated[str, typer.Option(help="Decoder run folder (holds decoder.pt).")],
+    out: Annotated[str, typer.Option(help="Output folder for latents-*.parquet and manifest.json.")],
+    protocol: Annotated[str, typer.Option(help="Fitting protocol: fast (default, tuned) or paper (800 iterations, 8000 samples).")] = "fast",
+    stacked: Annotated[bool, typer.Option("--stacked", help="One latent per vehicle from all its sweeps stacked (DeepSDF+MS).")] = False,
+    batch: Annotated[int, typer.Option(help="Latents optimised together in one forward/backward pass.")] = 16,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    seed: Annotated[int, typer.Option(help="Global seed (each latent depends on it and its instance and sweep only).")] = 0,
+    init_latents: Annotated[str | None, typer.Option(help="Latents folder of the decoder's training codes (default: DECODER/latents when present).")] = None,
+    no_free_space: Annotated[bool, typer.Option("--no-free-space", help="No free-space samples on the sensor-to-hit segments (the paper's samples only).")] = False,
+    max_rows: Annotated[int, typer.Option(help="Roll over to a new shard after this many latents.")] = 4096,
+    threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default); 1 is often fastest on a busy machine.")] = 0,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete the output folder first.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+) -> None:
+    """Fit one DeepSDF latent per sweep (the paper's equation 1), or per vehicle with --stacked (resumes)."""
+    import logging
+    from pathlib import Path
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.table import Table
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from mvdeepsdf.fitting import PROTOCOLS, FitJobConfig, FitJobError, LatentsError, SampleConfig, run_fit_job
+    from mvdeepsdf.runs import RunError
+    from mvdeepsdf.sweeps_io import SweepDataError
+
+    console = Console(stderr=True)
+    if threads > 0:
+        import torch
+
+        torch.set_num_threads(threads)
+    if protocol not in PROTOCOLS:
+        typer.echo(f"error: --protocol {protocol!r}: choose one of {', '.join(PROTOCOLS)}", err=True)
+        raise typer.Exit(2)
+    try:
+        samples = SampleConfig(free_space_per_point=0) if no_free_space else SampleConfig()
+        config = FitJobConfig(
+            sweeps=Path(sweeps), decoder=Path(decoder), out=Path(out), protocol=PROTOCOLS[protocol], samples=samples,
+            stacked=stacked, batch=batch, device=device, seed=seed,
+            init_latents=None if init_latents is None else Path(init_latents), max_rows=max_rows, overwrite=overwrite,
+        )
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    columns = [TextColumn("[bold]fit-latents"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, console=console, transient=False) as progress:
+        task = progress.add_task("fit", total=None)
+
+        def on_progress(done: int, total: int) -> None:
+            progress.update(task, completed=done, total=total)
+
+        try:
+            summary = run_fit_job(config, on_progress=on_progress)
+        except (FitJobError, LatentsError, RunError, SweepDataError, ValueError) as exc:
+            progress.stop()
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
+    if summary.already_complete:
+        console.print(f"{out}: already complete (same config); nothing to do", soft_wrap=True)
+    table = Table(title=f"mvdeepsdf fit-latents -> {out}", show_header=False)
+    for key, value in [
+        ("protocol", protocol + (" (stacked)" if stacked else "")),
+        ("device", summary.device),
+        ("start", summary.init),
+        ("latents", summary.latents),
+        ("vehicles", summary.instances),
+        ("resumed from earlier run", summary.resumed_latents),
+        ("fitted now", summary.fitted),
+        ("latents / s", f"{summary.latents_per_second:.2f}"),
+        ("mean iterations", f"{summary.mean_iterations:.1f}"),
+        ("mean final loss", f"{summary.mean_final_loss:.5f}"),
+        ("failures (empty sweeps)", len(summary.failures)),
+        ("seconds", f"{summary.seconds:.2f}"),
+    ]:
+        table.add_row(key, str(value))
+    console.print(table)
+    for f in summary.failures[:20]:
+        console.print(f"[yellow]skipped[/] {f['instance_id']}: {f['reason']}", soft_wrap=True)
+
+
+@app.command("train-decoder")
+def train_decoder_cmd(
+    sdf: Annotated[str, typer.Option(help="SDF data set folder (manifest.json of kind sdf + shards, from `pcgen sdf`).")],
+    out: Annotated[str, typer.Option(help="Run folder: config.json, checkpoint.pt, metrics.csv, decoder.pt, latents/.")],
+    preset: Annotated[str | None, typer.Option(help="Training preset: paper, cpu or tiny (default cpu; with --resume: the run's config).")] = None,
+    epochs: Annotated[int | None, typer.Option(help="Epochs (passes over all shapes).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/checkpoint.pt (same result as an uninterrupted run).")] = False,
+    device: Annotated[str | None, typer.Option(help="auto, cpu or cuda.")] = None,
+    samples_per_shape: Annotated[int | None, typer.Option(help="SDF samples per shape per epoch.")] = None,
+    batch_shapes: Annotated[int | None, typer.Option(help="Shapes per optimiser step.")] = None,
+    checkpoint_every: Annotated[int | None, typer.Option(help="Epochs between checkpoints (0: only at the end).")] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the initialisation and the sampling.")] = None,
+    split: Annotated[list[str] | None, typer.Option(help="Train on SDF rows of this split only (repeatable; default: all rows).")] = None,
+    threads: Annotated[int | None, typer.Option(help="torch CPU threads (default: torch's; 1 is faster on a busy shared machine).")] = None,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+) -> None:
+    """Train the DeepSDF decoder and one latent per training shape (stage one)."""
+    import dataclasses
+    import json
+    import logging
+    from pathlib import Path
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from mvdeepsdf.runs import RunError
+    from mvdeepsdf.sdf_data import SdfDataError
+    from mvdeepsdf.train_decoder import CONFIG_FILE, TRAIN_PRESETS, TrainDecoderConfig, train_decoder
+
+    console = Console(stderr=True)
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(max(1, threads))
+    stored = Path(out) / CONFIG_FILE
+    try:
+        if preset is not None and preset not in TRAIN_PRESETS:
+            raise ValueError(f"--preset {preset!r}: choose one of {', '.join(TRAIN_PRESETS)}")
+        if resume and preset is None and stored.is_file():
+            base = TrainDecoderConfig.from_dict(json.loads(stored.read_text()))
+        else:
+            base = TRAIN_PRESETS[preset or "cpu"]
+        overrides = {
+            "epochs": epochs, "device": device, "samples_per_shape": samples_per_shape, "shapes_per_batch": batch_shapes,
+            "checkpoint_every": checkpoint_every, "seed": seed, "splits": tuple(split) if split else None,
+        }
+        config = dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
+    except (ValueError, TypeError, json.JSONDecodeError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    columns = [TextColumn("[bold]train-decoder"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"),
+               TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, console=console) as progress:
+        task = progress.add_task("epochs", total=config.epochs, loss="-")
+
+        def on_epoch(stats) -> None:
+            progress.update(task, completed=stats.epoch, loss=f"{stats.loss:.5f}")
+
+        try:
+            result = train_decoder(sdf, out, config, resume=resume, on_epoch=on_epoch)
+        except (SdfDataError, RunError, ValueError, FloatingPointError) as exc:
+            progress.stop()
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
+    console.print(
+        f"decoder {result.decoder_id}: {result.epochs} epochs on {len(result.instance_ids)} shapes, final loss "
+        f"{result.final_loss:.5f}, {result.seconds:.1f} s -> {Path(out) / 'decoder.pt'}, latents in {result.latents_dir}"
+    )
+
+
 @app.callback()
 def _root() -> None:
     """MV-DeepSDF commands."""

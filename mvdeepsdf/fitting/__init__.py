@@ -1,0 +1,62 @@
+"""Latent fitting: one DeepSDF code per partial sweep (the paper's equation 1), batched and fast.
+
+- :mod:`.samples` -- fitting samples of a partial cloud (surface, normal offsets, free space).
+- :mod:`.protocols` -- :class:`FitProtocol` and the registry (``paper``, ``fast``).
+- :mod:`.optimize` -- :func:`fit_latents` (batched) and :func:`fit_latent_reference`.
+- :mod:`.job` -- :func:`run_fit_job`, the ``mvdeepsdf fit-latents`` job.
+"""
+
+from __future__ import annotations
+
+from .job import FitJobConfig, FitJobError, FitSummary, LatentsError, TrainingLatents, load_training_latents, run_fit_job
+from .optimize import (
+    LatentFit,
+    candidate_starts,
+    derive_seed,
+    fit_latent_reference,
+    fit_latents,
+    frozen,
+    latent_losses,
+    pool_loss,
+)
+from .protocols import DEFAULT_PROTOCOL, PROTOCOLS, FitProtocol, fit_protocol
+from .samples import (
+    FREE_SPACE,
+    OFFSET,
+    SURFACE,
+    FitSamples,
+    SampleConfig,
+    estimate_normals,
+    estimate_normals_reference,
+    make_fit_samples,
+)
+
+__all__ = [
+    "SURFACE",
+    "OFFSET",
+    "FREE_SPACE",
+    "SampleConfig",
+    "FitSamples",
+    "estimate_normals",
+    "estimate_normals_reference",
+    "make_fit_samples",
+    "FitProtocol",
+    "PROTOCOLS",
+    "DEFAULT_PROTOCOL",
+    "fit_protocol",
+    "LatentFit",
+    "derive_seed",
+    "frozen",
+    "candidate_starts",
+    "latent_losses",
+    "pool_loss",
+    "fit_latents",
+    "fit_latent_reference",
+    "LatentsError",
+    "FitJobError",
+    "FitJobConfig",
+    "FitSummary",
+    "TrainingLatents",
+    "load_training_latents",
+    "run_fit_job",
+]

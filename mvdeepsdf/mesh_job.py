@@ -1,0 +1,290 @@
+"""Meshing latent codes: one mesh file per row of a latents shard (``mvdeepsdf mesh``).
+
+Input: a latents Parquet shard (:func:`data_manifests.schemas.latents_kind`) or a latents folder
+(``manifest.json`` + shards, read by :func:`mvdeepsdf.latent_shards.read_latents`), and a decoder
+run folder (:func:`mvdeepsdf.runs.load_decoder`). The latent size must match the decoder's (an
+error otherwise); a row whose ``decoder_id`` differs from the decoder's is meshed with a warning.
+
+Output, in ``out_dir``: ``<instance_id>.<fmt>`` for a whole-vehicle code (``sweep_index`` null),
+``<instance_id>_sweep<k>.<fmt>`` for the code of sweep k, each written atomically, and
+``meshing.json`` (written last, atomically): the resolved config, the decoder and its id, the
+input, and per mesh its file, evaluations, seconds, vertex / face / component counts, or why it is
+empty. A row with no surface on the grid writes no mesh file and is listed with its reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+import numpy as np
+
+from data_manifests.schemas import KIND_KEY, LATENT_KINDS
+
+from mvdeepsdf.meshing import MESH_FORMATS, MeshingConfig, decoder_sdf, extract_mesh, extract_mesh_dense, write_mesh
+from mvdeepsdf.runs import load_decoder, resolve_device
+
+__all__ = ["MeshJobError", "MeshJobConfig", "LatentRow", "MeshRecord", "REPORT_NAME", "read_latent_rows", "mesh_file_name", "mesh_latents"]
+
+log = logging.getLogger(__name__)
+
+REPORT_NAME = "meshing.json"
+"""The job's record, written beside the meshes."""
+
+
+class MeshJobError(ValueError):
+    """The inputs of a meshing job do not fit together; the message names the file."""
+
+
+@dataclass(frozen=True)
+class MeshJobConfig:
+    """A meshing job: how to mesh, what to write, which rows."""
+
+    meshing: MeshingConfig = field(default_factory=MeshingConfig)
+    """Grid, level and band settings."""
+    file_format: str = "ply"
+    """``ply`` (binary) or ``obj``."""
+    dense: bool = False
+    """Evaluate the whole grid (the slow reference) instead of coarse-to-fine."""
+    instances: tuple[str, ...] = ()
+    """Mesh only these instance ids (empty: all rows)."""
+    kinds: tuple[str, ...] = ()
+    """Mesh only rows of these latent kinds (empty: all)."""
+    device: str = "auto"
+    """``auto``, ``cpu`` or ``cuda[:i]``."""
+    decoder_chunk: int = 65536
+    """Points per decoder call."""
+
+    def __post_init__(self) -> None:
+        if self.file_format not in MESH_FORMATS:
+            raise ValueError(f"file_format must be one of {MESH_FORMATS}, got {self.file_format!r}")
+        bad = sorted(set(self.kinds) - set(LATENT_KINDS))
+        if bad:
+            raise ValueError(f"unknown latent kind(s) {bad}; kinds: {LATENT_KINDS}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["instances"], d["kinds"] = list(self.instances), list(self.kinds)
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class LatentRow:
+    """One latent code to mesh."""
+
+    instance_id: str
+    """The vehicle."""
+    sweep_index: int | None
+    """The sweep the code was fitted to; None for a whole-vehicle code."""
+    kind: str
+    """One of :data:`~data_manifests.schemas.LATENT_KINDS`."""
+    latent: np.ndarray
+    """(D,) float32 code."""
+    decoder_id: str
+    """Id of the decoder the code was fitted against."""
+
+
+@dataclass(frozen=True)
+class MeshRecord:
+    """What the job did with one row."""
+
+    instance_id: str
+    """The vehicle."""
+    sweep_index: int | None
+    """The sweep, or None."""
+    kind: str
+    """Latent kind."""
+    file: str | None
+    """Mesh file name in the output folder; None when no surface was found."""
+    evaluations: int
+    """Decoder evaluations used."""
+    seconds: float
+    """Wall time of the extraction."""
+    vertices: int
+    """Vertex count (0 when empty)."""
+    faces: int
+    """Face count (0 when empty)."""
+    components: int
+    """Connected components of the mesh."""
+    message: str = ""
+    """Why no mesh was written; empty otherwise."""
+
+
+def read_latent_rows(path: str | os.PathLike[str]) -> list[LatentRow]:
+    """Rows of a latents shard file or of a latents folder (``manifest.json`` + shards).
+
+    Raises:
+        MeshJobError: the path is missing, not a latents shard / folder, or unreadable.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from data_manifests.manifest import ManifestError
+
+    from mvdeepsdf.latent_shards import read_latents
+
+    p = Path(path)
+    if p.is_dir():
+        try:
+            t = read_latents(p)
+        except ManifestError as exc:
+            raise MeshJobError(str(exc)) from None
+        return [
+            LatentRow(iid, None if s < 0 else int(s), k, z, d)
+            for iid, s, k, z, d in zip(t.instance_ids, t.sweep_index, t.kind, t.latents, t.decoder_ids)
+        ]
+    if not p.is_file():
+        raise MeshJobError(f"{p}: no such latents shard or folder")
+    try:
+        table = pq.read_table(p)
+    except (OSError, pa.ArrowException) as exc:
+        raise MeshJobError(f"{p}: not readable Parquet: {exc}") from None
+    kind = (table.schema.metadata or {}).get(KIND_KEY)
+    if kind != b"latents":
+        raise MeshJobError(f"{p}: file metadata says kind {kind!r}, expected b'latents'")
+    lat_type = table.schema.field("latent").type if "latent" in table.schema.names else None
+    if not (isinstance(lat_type, pa.FixedSizeListType) and pa.types.is_float32(lat_type.value_type)):
+        raise MeshJobError(f"{p}: column 'latent' is {lat_type}, expected fixed_size_list<float32, D>")
+    dim = lat_type.list_size
+    latents = table.column("latent").combine_chunks().flatten().to_numpy().reshape(-1, dim).astype(np.float32)
+    cols = {name: table.column(name).to_pylist() for name in ("instance_id", "sweep_index", "kind", "decoder_id")}
+    return [
+        LatentRow(str(iid), None if s is None else int(s), str(k), latents[i], str(d))
+        for i, (iid, s, k, d) in enumerate(zip(cols["instance_id"], cols["sweep_index"], cols["kind"], cols["decoder_id"]))
+    ]
+
+
+def mesh_file_name(row: LatentRow, file_format: str) -> str:
+    """``<instance_id>.<fmt>``, or ``<instance_id>_sweep<k>.<fmt>`` for a per-sweep code.
+
+    Instance ids may hold ``/`` (sub-folders); absolute ids and ``..`` parts are refused.
+    """
+    pure = PurePosixPath(row.instance_id)
+    if not row.instance_id or pure.is_absolute() or ".." in pure.parts or "\\" in row.instance_id:
+        raise MeshJobError(f"instance id {row.instance_id!r} cannot name a file inside the output folder")
+    stem = row.instance_id if row.sweep_index is None else f"{row.instance_id}_sweep{row.sweep_index}"
+    return f"{stem}.{file_format}"
+
+
+def _atomic_json(path: Path, data: Any) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(json.dumps(data, indent=2, allow_nan=False) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def mesh_latents(
+    latents: str | os.PathLike[str],
+    decoder_run: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    config: MeshJobConfig | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> list[MeshRecord]:
+    """Mesh every selected row of ``latents`` with the decoder of ``decoder_run`` into ``out_dir``.
+
+    Args:
+        latents: a latents shard file or folder.
+        decoder_run: a decoder run folder (``decoder.pt``).
+        out_dir: where the meshes and ``meshing.json`` go (created).
+        config: the job; defaults to :class:`MeshJobConfig`'s.
+        progress: called as ``progress(done, total, file_name)`` after each row.
+
+    Returns:
+        One :class:`MeshRecord` per meshed row, in input order.
+
+    Raises:
+        MeshJobError: no rows selected, a latent size that does not match the decoder, or two
+            rows that would write the same file.
+    """
+    config = config or MeshJobConfig()
+    rows = read_latent_rows(latents)
+    if config.instances:
+        missing = sorted(set(config.instances) - {r.instance_id for r in rows})
+        if missing:
+            raise MeshJobError(f"{latents}: no row for instance(s) {missing}")
+        rows = [r for r in rows if r.instance_id in config.instances]
+    if config.kinds:
+        rows = [r for r in rows if r.kind in config.kinds]
+    if not rows:
+        raise MeshJobError(f"{latents}: no latent rows to mesh (after the instance / kind filters)")
+
+    device = resolve_device(config.device)
+    decoder, decoder_id = load_decoder(decoder_run, device=device)
+    dim = decoder.config.latent_size
+    sizes = sorted({len(r.latent) for r in rows})
+    if sizes != [dim]:
+        raise MeshJobError(
+            f"{latents}: latents have {sizes[0] if len(sizes) == 1 else sizes} values, but the decoder in "
+            f"{decoder_run} expects latent_size {dim}: these codes were fitted against another decoder"
+        )
+    others = sorted({r.decoder_id for r in rows} - {decoder_id})
+    if others:
+        log.warning(
+            "%d of %d rows were fitted against decoder(s) %s, not this decoder (%s): the meshes may be meaningless",
+            sum(r.decoder_id != decoder_id for r in rows), len(rows), ", ".join(others), decoder_id,
+        )
+
+    names = [mesh_file_name(r, config.file_format) for r in rows]
+    seen: dict[str, LatentRow] = {}
+    for name, r in zip(names, rows):
+        if name in seen:
+            raise MeshJobError(
+                f"{latents}: two rows would write {name} (kinds {seen[name].kind!r} and {r.kind!r}); "
+                f"select one kind (--kind)"
+            )
+        seen[name] = r
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    extract = extract_mesh_dense if config.dense else extract_mesh
+    records: list[MeshRecord] = []
+    t0 = time.perf_counter()
+    for n_done, (name, r) in enumerate(zip(names, rows), start=1):
+        result = extract(decoder_sdf(decoder, r.latent, chunk_size=config.decoder_chunk), config.meshing)
+        if result.is_empty:
+            log.warning("%s: %s", name, result.message)
+        else:
+            write_mesh(out / name, result.vertices, result.faces, config.file_format)
+        records.append(
+            MeshRecord(
+                instance_id=r.instance_id,
+                sweep_index=r.sweep_index,
+                kind=r.kind,
+                file=None if result.is_empty else name,
+                evaluations=result.evaluations,
+                seconds=round(result.seconds, 4),
+                vertices=len(result.vertices),
+                faces=len(result.faces),
+                components=result.num_components(),
+                message=result.message,
+            )
+        )
+        if progress is not None:
+            progress(n_done, len(rows), name)
+
+    report = {
+        "created_by": "mvdeepsdf mesh",
+        "config": config.to_dict(),
+        "latents": str(latents),
+        "decoder_run": str(decoder_run),
+        "decoder_id": decoder_id,
+        "device": str(device),
+        "seconds": round(time.perf_counter() - t0, 3),
+        "meshes": [dataclasses.asdict(rec) for rec in records],
+    }
+    _atomic_json(out / REPORT_NAME, report)
+    log.info("meshed %d rows into %s (%d without a surface)", len(records), out, sum(rec.file is None for rec in records))
+    return records

@@ -1,0 +1,45 @@
+"""Stage-two training: the loss goes down, resume equals an uninterrupted run, clear errors."""
+
+import pytest
+import torch
+
+from mvdeepsdf.mvnet import MVNetConfig
+from mvdeepsdf.runs import RunError
+from mvdeepsdf.train_mv import TrainMVConfig, load_mv_model, train_mv
+from test_set_data import D, sets  # noqa: F401  (module fixture)
+
+
+def _cfg(**kw):
+    base = dict(net=MVNetConfig(latent_size=D, feature_size=32, first_width=16), epochs=4, lr=1e-3,
+                points_per_sweep=32, train_split=None, val_fraction=0.3, tensorboard=False)
+    base.update(kw)
+    return TrainMVConfig(**base)
+
+
+def test_training_lowers_the_loss_and_writes_the_model(sets, tmp_path):
+    hist = train_mv(sets / "sweeps", sets / "sweep_latents", sets / "targets", tmp_path / "run", _cfg(epochs=6))
+    assert len(hist) == 6 and hist[-1].train_loss < hist[0].train_loss
+    assert (tmp_path / "run" / "metrics.csv").read_text().count("\n") == 7
+    model = load_mv_model(tmp_path / "run")
+    assert model.config.latent_size == D
+
+
+def test_resume_equals_uninterrupted(sets, tmp_path):
+    train_mv(sets / "sweeps", sets / "sweep_latents", sets / "targets", tmp_path / "a", _cfg())
+    train_mv(sets / "sweeps", sets / "sweep_latents", sets / "targets", tmp_path / "b", _cfg(), stop_after=2)
+    assert not (tmp_path / "b" / "model.pt").exists()
+    with pytest.raises(RunError, match="--resume"):
+        train_mv(sets / "sweeps", sets / "sweep_latents", sets / "targets", tmp_path / "b", _cfg())
+    rest = train_mv(sets / "sweeps", sets / "sweep_latents", sets / "targets", tmp_path / "b", _cfg(), resume=True)
+    assert [e.epoch for e in rest] == [3, 4]
+    a, b = load_mv_model(tmp_path / "a"), load_mv_model(tmp_path / "b")
+    for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(va, vb), k
+    with pytest.raises(RunError, match="different config"):
+        train_mv(sets / "sweeps", sets / "sweep_latents", sets / "targets", tmp_path / "b", _cfg(lr=2e-3), resume=True)
+
+
+def test_latent_size_mismatch(sets, tmp_path):
+    bad = _cfg(net=MVNetConfig(latent_size=D + 2, feature_size=32, first_width=16))
+    with pytest.raises(RunError, match="have size"):
+        train_mv(sets / "sweeps", sets / "sweep_latents", sets / "targets", tmp_path / "r", bad)
