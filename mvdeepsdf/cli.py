@@ -240,6 +240,65 @@ def train_decoder_cmd(
     )
 
 
+@app.command("train")
+def train_cmd(
+    shards: Annotated[str, typer.Option("--shards", help="Sweep folder (from `pcgen render`).")],
+    latents: Annotated[str, typer.Option("--latents", help="Per-sweep latents folder (from `mvdeepsdf fit-latents`).")],
+    decoder: Annotated[str, typer.Option("--decoder", help="Decoder run folder; its latents/ are the targets.")],
+    out: Annotated[str, typer.Option("--out", help="Run folder: config.json, checkpoint.pt, metrics.csv, model.pt.")],
+    epochs: Annotated[int, typer.Option(help="Epochs (the paper: 20).")] = 20,
+    lr: Annotated[float, typer.Option(help="Adam learning rate (the paper: 1e-5).")] = 1e-5,
+    batch_vehicles: Annotated[int, typer.Option(help="Vehicles per step (the paper: 1).")] = 1,
+    variant: Annotated[str, typer.Option(help="full, encoder_only, multiplicative or max_pool (the paper's ablations).")] = "full",
+    feature_size: Annotated[int, typer.Option(help="PCN global feature size (the paper: 1024).")] = 1024,
+    points: Annotated[int, typer.Option(help="FPS points per sweep (the paper: 256).")] = 256,
+    max_sweeps: Annotated[int | None, typer.Option(help="Use at most this many sweeps per vehicle.")] = None,
+    split: Annotated[str, typer.Option(help="Sweep split to train on ('' for all).")] = "train",
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/checkpoint.pt.")] = False,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    seed: Annotated[int, typer.Option(help="Seed of the initialisation and the data order.")] = 0,
+) -> None:
+    """Train the MV-DeepSDF set network on sweeps + per-sweep latents -> ground-truth latents (stage two)."""
+    from pathlib import Path
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from mvdeepsdf.latent_shards import read_latents
+    from mvdeepsdf.mvnet import MVNetConfig
+    from mvdeepsdf.runs import RunError
+    from mvdeepsdf.sweeps_io import SweepDataError
+    from mvdeepsdf.train_mv import TrainMVConfig, train_mv
+
+    console = Console(stderr=True)
+    targets = Path(decoder) / "latents"
+    try:
+        dim = read_latents(latents).latents.shape[1]
+        config = TrainMVConfig(
+            net=MVNetConfig(latent_size=dim, feature_size=feature_size, variant=variant), epochs=epochs, lr=lr,
+            batch_vehicles=batch_vehicles, points_per_sweep=points, max_sweeps=max_sweeps, train_split=split or None, seed=seed,
+        )
+    except Exception as exc:  # bad folder or option: one clear line
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    columns = [TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("train {task.fields[tl]} val {task.fields[vl]}"), TimeElapsedColumn()]
+    with Progress(*columns, console=console) as progress:
+        task = progress.add_task("epochs", total=epochs, tl="-", vl="-")
+
+        def on_epoch(e) -> None:
+            progress.update(task, completed=e.epoch, tl=f"{e.train_loss:.3g}", vl=f"{e.val_loss:.3g}")
+
+        try:
+            history = train_mv(shards, latents, targets, out, config, device=device, resume=resume, on_epoch=on_epoch)
+        except (RunError, SweepDataError, ValueError) as exc:
+            progress.stop()
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
+    last = history[-1] if history else None
+    if last is not None:
+        console.print(f"MV-DeepSDF ({variant}): {last.epoch} epochs, train MSE {last.train_loss:.4g}, val MSE {last.val_loss:.4g} -> {Path(out) / 'model.pt'}")
+
+
 @app.callback()
 def _root() -> None:
     """MV-DeepSDF commands."""

@@ -43,3 +43,23 @@ def test_latent_size_mismatch(sets, tmp_path):
     bad = _cfg(net=MVNetConfig(latent_size=D + 2, feature_size=32, first_width=16))
     with pytest.raises(RunError, match="have size"):
         train_mv(sets / "sweeps", sets / "sweep_latents", sets / "targets", tmp_path / "r", bad)
+
+
+def test_cli_train(sets, tmp_path):
+    from typer.testing import CliRunner
+
+    from mvdeepsdf.cli import app
+
+    dec = tmp_path / "dec"
+    (dec).mkdir()
+    import shutil
+
+    shutil.copytree(sets / "targets", dec / "latents")
+    r = CliRunner().invoke(app, ["train", "--shards", str(sets / "sweeps"), "--latents", str(sets / "sweep_latents"),
+                                 "--decoder", str(dec), "--out", str(tmp_path / "run"), "--epochs", "2", "--lr", "1e-3",
+                                 "--feature-size", "32", "--points", "32", "--split", ""])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "run" / "model.pt").is_file()
+    r = CliRunner().invoke(app, ["train", "--shards", str(tmp_path / "nope"), "--latents", str(sets / "sweep_latents"),
+                                 "--decoder", str(dec), "--out", str(tmp_path / "run2")])
+    assert r.exit_code == 2 and "error:" in r.output
