@@ -12,6 +12,7 @@ trainer, a notebook, pandas / polars / duckdb users) can depend on it.
 
 from __future__ import annotations
 
+from .atomic import atomic_write_bytes, atomic_write_text, fsync_dir
 from .datasets import (
     DatasetDefinition,
     DatasetDefinitionError,
@@ -62,6 +63,10 @@ from .shards import (
 from .validate import CHECKS, ERROR, WARNING, Issue, ValidationReport, validate_dataset
 
 __all__ = [
+    # atomic writes
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "fsync_dir",
     # schemas
     "KIND_KEY",
     "VERSION_KEY",

@@ -27,7 +27,8 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from .schemas import ShardKind
-from .shards import ShardInfo, _fsync_dir, sha256_file
+from .atomic import atomic_write_text, fsync_dir
+from .shards import ShardInfo, sha256_file
 
 __all__ = [
     "MANIFEST_NAME",
@@ -192,20 +193,6 @@ def check_json_schema(
 
 
 # -- the manifest ---------------------------------------------------------------------------------
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
 def _manifest_path(path: str | os.PathLike[str]) -> Path:
     p = Path(path)
     return p / MANIFEST_NAME if p.is_dir() else p
@@ -347,7 +334,7 @@ class Manifest:
             text = json.dumps(data, indent=2, allow_nan=False, ensure_ascii=False) + "\n"
         except ValueError as exc:
             raise ManifestError(f"not JSON-serialisable: {exc}", path=p) from None
-        _atomic_write_text(p, text)
+        atomic_write_text(p, text)
         self.config_hash = data["config_hash"]
         log.debug("wrote manifest %s (%s, %d shards)", p, self.status, len(self.shards))
         return p
@@ -414,7 +401,7 @@ def recover_shards(
         log.warning("recover: deleting %s", p)
         p.unlink(missing_ok=True)
     if doomed:
-        _fsync_dir(root)
+        fsync_dir(root)
     return kept
 
 

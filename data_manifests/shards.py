@@ -30,6 +30,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from .atomic import fsync_dir
 from .schemas import ShardKind
 
 __all__ = [
@@ -140,20 +141,6 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
         while chunk := f.read(_HASH_CHUNK):
             h.update(chunk)
     return h.hexdigest()
-
-
-def _fsync_dir(path: Path) -> None:
-    """fsync a directory so a rename inside it is durable (a no-op where unsupported)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - e.g. Windows
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
 
 
 def _castable(src: pa.DataType, dst: pa.DataType) -> bool:
@@ -395,7 +382,7 @@ class ShardWriter:
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
-        _fsync_dir(self.out_dir)
+        fsync_dir(self.out_dir)
 
         keys = [str(k) for k in pc.unique(table.column("instance_id")).to_pylist()] if (
             "instance_id" in table.column_names

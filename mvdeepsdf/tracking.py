@@ -6,10 +6,11 @@ import csv
 import io
 import json
 import logging
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+from data_manifests.atomic import atomic_write_bytes
 
 __all__ = ["atomic_bytes", "atomic_json", "MetricsLog"]
 
@@ -17,18 +18,8 @@ log = logging.getLogger(__name__)
 
 
 def atomic_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file, fsync and rename: never half-written."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """Write ``data`` to ``path`` atomically (see :mod:`data_manifests.atomic`)."""
+    atomic_write_bytes(path, data)
 
 
 def atomic_json(path: str | Path, obj: Any) -> None:
