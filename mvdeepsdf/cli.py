@@ -299,6 +299,111 @@ def train_cmd(
         console.print(f"MV-DeepSDF ({variant}): {last.epoch} epochs, train MSE {last.train_loss:.4g}, val MSE {last.val_loss:.4g} -> {Path(out) / 'model.pt'}")
 
 
+@app.command("reconstruct")
+def reconstruct_cmd(
+    sweeps: Annotated[str, typer.Option(help="Sweep folder (from `pcgen render`) of the vehicles to reconstruct.")],
+    decoder: Annotated[str, typer.Option(help="Decoder run folder (holds decoder.pt) the MV runs were trained against.")],
+    out: Annotated[str, typer.Option(help="Output folder: OUT/<method>/{latents,meshes}/, OUT/reconstruct.json.")],
+    model: Annotated[list[str] | None, typer.Option(help="MV-DeepSDF run folder (model.pt), as RUN or NAME=RUN (repeatable; the first bare RUN is named 'mvdeepsdf').")] = None,
+    latents: Annotated[str | None, typer.Option(help="Per-sweep latents folder (from `fit-latents`); default: fit them into OUT/sweep_latents (fast protocol).")] = None,
+    stacked_latents: Annotated[str | None, typer.Option(help="Stacked latents folder (from `fit-latents --stacked`) for the deepsdf_stacked baseline.")] = None,
+    baseline: Annotated[list[str] | None, typer.Option(help="Baselines to produce (repeatable): deepsdf_best_single, deepsdf_stacked, mean_latent; default all (stacked needs --stacked-latents).")] = None,
+    no_baselines: Annotated[bool, typer.Option("--no-baselines", help="Only the MV-DeepSDF runs.")] = False,
+    resolution: Annotated[int, typer.Option(help="Marching-cubes grid points per axis over [-bound, bound]^3.")] = 128,
+    file_format: Annotated[str, typer.Option("--format", help="Mesh file format: ply or obj.")] = "ply",
+    split: Annotated[str | None, typer.Option(help="Reconstruct only vehicles of this sweep split (default: all).")] = None,
+    instance: Annotated[list[str] | None, typer.Option(help="Reconstruct only this instance id (repeatable).")] = None,
+    max_sweeps: Annotated[int | None, typer.Option(help="Use at most this many sweeps per vehicle (default: the MV run's setting, else all).")] = None,
+    points: Annotated[int | None, typer.Option(help="FPS points per sweep (default: the MV run's setting, else 256).")] = None,
+    batch: Annotated[int, typer.Option(help="Vehicles per MV-DeepSDF pass and latents per fitting batch.")] = 16,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    seed: Annotated[int, typer.Option(help="Seed of the latent fitting (when --latents is not given).")] = 0,
+    threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default).")] = 0,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+) -> None:
+    """Reconstruct each vehicle with MV-DeepSDF and the baselines: one latent and one mesh per vehicle and method."""
+    import logging
+    from pathlib import Path
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from mvdeepsdf.reconstruct import BASELINES, ReconstructConfig, ReconstructError, model_specs, reconstruct
+    from mvdeepsdf.runs import RunError
+    from mvdeepsdf.sweeps_io import SweepDataError
+
+    if threads > 0:
+        import torch
+
+        torch.set_num_threads(threads)
+    try:
+        config = ReconstructConfig(
+            sweeps=Path(sweeps), decoder=Path(decoder), out=Path(out), models=model_specs(model or []),
+            latents=None if latents is None else Path(latents),
+            stacked_latents=None if stacked_latents is None else Path(stacked_latents),
+            baselines=() if no_baselines else tuple(baseline or BASELINES), resolution=resolution,
+            file_format=file_format.lower(), split=split, instances=tuple(instance or ()), max_sweeps=max_sweeps,
+            points_per_sweep=points, batch=batch, device=device, seed=seed,
+        )
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+
+    def progress(stage: str, done: int, total: int) -> None:
+        if done == total:
+            typer.echo(f"{stage}: {done} / {total}", err=True)
+
+    try:
+        result = reconstruct(config, progress=progress)
+    except (ReconstructError, RunError, SweepDataError, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    typer.echo(f"reconstructed {len(result.instances)} vehicles in {result.seconds:.1f} s -> {out}")
+    for m in result.methods:
+        kind = "per sweep" if m.per_sweep else "per vehicle"
+        typer.echo(f"  {m.name}: {len(m.records) - m.empty} meshes ({kind}) in {m.meshes}" + (f", {m.empty} without a surface" if m.empty else ""))
+
+
+@app.command("evaluate")
+def evaluate_cmd(
+    out: Annotated[str, typer.Option(help="Output folder: results.csv, results.md, per_vehicle.csv, evaluation.json, figures/.")],
+    methods: Annotated[list[str] | None, typer.Option("--methods", "--method", help="NAME=DIR: a method's meshes folder (repeatable; rows in this order).")] = None,
+    run: Annotated[str | None, typer.Option(help="A `mvdeepsdf reconstruct` output folder: evaluate all its methods (before any --methods).")] = None,
+    protocol: Annotated[str, typer.Option(help="synthetic (Chamfer to ground-truth meshes) or wild (ACD and recall to the stacked sweeps).")] = "synthetic",
+    gt_meshes: Annotated[str | None, typer.Option(help="Folder of normalised ground-truth meshes <instance_id>.ply (`pcgen meshes export`); synthetic.")] = None,
+    sweeps: Annotated[str | None, typer.Option(help="Sweep folder: the ground truth of the wild protocol; drawn in the figures.")] = None,
+    points: Annotated[int, typer.Option(help="Points sampled on each mesh (the paper: 30000).")] = 30000,
+    recall_threshold: Annotated[float, typer.Option(help="Wild: recall threshold t on the squared distance, squared canonical units (the paper: 0.1).")] = 0.1,
+    figures: Annotated[int, typer.Option(help="Figures for the first N vehicles (0: none).")] = 8,
+    instance: Annotated[list[str] | None, typer.Option(help="Evaluate only this instance id (repeatable).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the surface sampling.")] = 0,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+) -> None:
+    """Score reconstructions (method.md section 6): CD (synthetic) or ACD + recall (wild), mean and median x 1e3."""
+    import logging
+    from pathlib import Path
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from mvdeepsdf.evaluate import EvalConfig, EvaluateError, evaluate
+    from mvdeepsdf.reconstruct import ReconstructError, parse_named, read_reconstruction
+    from mvdeepsdf.sweeps_io import SweepDataError
+
+    try:
+        pairs = read_reconstruction(run) if run is not None else []
+        for value in methods or []:
+            if "=" not in value:
+                raise EvaluateError(f"--methods {value!r}: expected NAME=DIR")
+            pairs.append(parse_named(value, ""))
+        if not pairs:
+            raise EvaluateError("nothing to evaluate: give --run DIR and/or --methods NAME=DIR")
+        config = EvalConfig(protocol=protocol, points=points, recall_threshold=recall_threshold, figures=figures,
+                            instances=tuple(instance or ()), seed=seed)
+        result = evaluate(pairs, out, config, gt_meshes=gt_meshes, sweeps=sweeps)
+    except (EvaluateError, ReconstructError, SweepDataError, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    typer.echo(result.files["results_md"].read_text())
+    typer.echo(f"wrote {out}/results.csv, results.md, per_vehicle.csv" + (", figures/" if "figures" in result.files else ""))
+
+
 @app.callback()
 def _root() -> None:
     """MV-DeepSDF commands."""

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from data_manifests.atomic import atomic_write_text
 from data_manifests.schemas import KIND_KEY, LATENT_KINDS
 
 from mvdeepsdf.meshing import MESH_FORMATS, MeshingConfig, decoder_sdf, extract_mesh, extract_mesh_dense, write_mesh
@@ -174,16 +175,7 @@ def mesh_file_name(row: LatentRow, file_format: str) -> str:
 
 
 def _atomic_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(json.dumps(data, indent=2, allow_nan=False) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
 
 
 def mesh_latents(

@@ -56,6 +56,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from data_manifests.atomic import atomic_write_bytes
+
 __all__ = [
     "SdfFn",
     "MeshingConfig",
@@ -543,14 +545,4 @@ def write_mesh(path: str | os.PathLike[str], vertices: np.ndarray, faces: np.nda
     if isinstance(data, str):
         data = data.encode()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_bytes(path, data)
