@@ -326,6 +326,7 @@ def reconstruct_cmd(
     from pathlib import Path
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from mvdeepsdf.fitting import FitJobError
     from mvdeepsdf.reconstruct import BASELINES, ReconstructConfig, ReconstructError, model_specs, reconstruct
     from mvdeepsdf.runs import RunError
     from mvdeepsdf.sweeps_io import SweepDataError
@@ -353,7 +354,7 @@ def reconstruct_cmd(
 
     try:
         result = reconstruct(config, progress=progress)
-    except (ReconstructError, RunError, SweepDataError, ValueError) as exc:
+    except (ReconstructError, RunError, SweepDataError, FitJobError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
     typer.echo(f"reconstructed {len(result.instances)} vehicles in {result.seconds:.1f} s -> {out}")
@@ -375,6 +376,7 @@ def evaluate_cmd(
     figures: Annotated[int, typer.Option(help="Figures for the first N vehicles (0: none).")] = 8,
     instance: Annotated[list[str] | None, typer.Option(help="Evaluate only this instance id (repeatable).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the surface sampling.")] = 0,
+    unit_sphere: Annotated[bool, typer.Option("--unit-sphere", help="Score in DeepSDF's unit-sphere units (the paper's): each vehicle scaled by 1 / (1.03 max|v|) of its ground-truth mesh; needs --gt-meshes.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
     """Score reconstructions (method.md section 6): CD (synthetic) or ACD + recall (wild), mean and median x 1e3."""
@@ -395,7 +397,7 @@ def evaluate_cmd(
         if not pairs:
             raise EvaluateError("nothing to evaluate: give --run DIR and/or --methods NAME=DIR")
         config = EvalConfig(protocol=protocol, points=points, recall_threshold=recall_threshold, figures=figures,
-                            instances=tuple(instance or ()), seed=seed)
+                            instances=tuple(instance or ()), seed=seed, unit_sphere=unit_sphere)
         result = evaluate(pairs, out, config, gt_meshes=gt_meshes, sweeps=sweeps)
     except (EvaluateError, ReconstructError, SweepDataError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)

@@ -1,0 +1,545 @@
+"""``mvdeepsdf evaluate``: score methods' meshes with the paper's protocols (method.md section 6).
+
+- ``synthetic`` (ground-truth meshes known): Chamfer distance, 30,000 area-weighted points on the
+  ground-truth mesh and on the reconstruction, the sum of the two directions' mean squared
+  nearest-neighbour distances (:func:`mvdeepsdf.metrics.chamfer_distance`); mean and median over
+  the vehicles, x 1e3.
+- ``wild`` (no mesh): the ground truth X is all sweeps of the vehicle stacked, cleaned by
+  statistical outlier removal (k = 20, std ratio 2); ACD(X, Y) = mean over X of the squared
+  distance to the nearest of 30,000 points Y on the reconstruction (x 1e3) and recall = share of X
+  with that squared distance <= t (t = 0.1, printed in percent).
+
+Units: every distance is in the canonical vehicle frame (largest half-extent 1), so CD and ACD are
+squared canonical units (x 1e3 in the tables) and ``t`` a squared distance in canonical units. The
+paper normalises into DeepSDF's unit sphere instead, so its numbers compare with ours only up to
+the square of the ratio of the two scales (about 1.15^2 for a car: see the README);
+``EvalConfig(unit_sphere=True)`` (``--unit-sphere``) scores in that normalisation instead, dividing
+each vehicle's points by 1.03 x the farthest vertex of its ground-truth mesh (then t applies there).
+
+A method whose meshes are per sweep (``<id>_sweep<k>.ply``; ``deepsdf_best_single``) is scored by
+its best sweep: the per-sweep mesh with the lowest CD (synthetic) or ACD (wild). Methods are
+compared on the same vehicles: those with ground truth that every method reconstructed (the
+``missing`` column counts the others per method).
+
+Each method folder is a meshes folder written by ``mvdeepsdf mesh`` / ``reconstruct``
+(``meshing.json`` + meshes) or any folder of ``<instance_id>.ply`` / ``<instance_id>_sweep<k>.ply``.
+Ground-truth meshes: a folder of normalised ``<instance_id>.ply`` (``pcgen meshes export``).
+
+Output in ``out``: ``results.csv`` (one row per method), ``results.md`` (the paper's table),
+``per_vehicle.csv``, ``evaluation.json`` (config and inputs) and ``figures/<instance_id>.png``
+(sweeps, each method's mesh, the ground truth), all written atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import logging
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mvdeepsdf import __version__
+from mvdeepsdf.metrics import (
+    CHAMFER_POINTS,
+    RECALL_THRESHOLD,
+    chamfer_distance,
+    nearest_sq_distances,
+    sample_surface,
+    statistical_outlier_removal,
+)
+from mvdeepsdf.tracking import atomic_bytes, atomic_json
+
+__all__ = [
+    "PROTOCOLS",
+    "METHOD_TITLES",
+    "EvaluateError",
+    "EvalConfig",
+    "MethodMeshes",
+    "VehicleScore",
+    "MethodScore",
+    "EvalResult",
+    "list_meshes",
+    "load_mesh",
+    "best_single",
+    "score_mesh",
+    "evaluate",
+    "results_markdown",
+]
+
+log = logging.getLogger(__name__)
+
+PROTOCOLS = ("synthetic", "wild")
+"""Evaluation protocols (method.md section 6)."""
+
+METHOD_TITLES = {
+    "deepsdf_best_single": "DeepSDF (best single sweep)",
+    "deepsdf_stacked": "DeepSDF + MS (stacked)",
+    "mean_latent": "Mean of the sweep latents",
+    "mvdeepsdf": "MV-DeepSDF",
+}
+"""Paper-style row titles of the known method names (others are printed as they are)."""
+
+MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl")
+"""Mesh files a method or ground-truth folder may hold."""
+_SWEEP_FILE = re.compile(r"^(?P<id>.+)_sweep(?P<k>\d+)$")
+SCALE = 1e3
+"""Factor of the reported CD / ACD values (the paper's x 1e3)."""
+
+
+class EvaluateError(ValueError):
+    """Inputs of an evaluation that cannot be used; the message names the folder or file."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """How the meshes are scored."""
+
+    protocol: str = "synthetic"
+    """``synthetic`` (ground-truth meshes) or ``wild`` (stacked sweeps as ground truth)."""
+    points: int = CHAMFER_POINTS
+    """Points sampled on each mesh (the paper's 30,000)."""
+    seed: int = 0
+    """Ground-truth meshes are sampled with ``seed``, reconstructions with ``seed + 1``."""
+    recall_threshold: float = RECALL_THRESHOLD
+    """``wild``: recall threshold t on the squared distance, squared canonical (or unit-sphere) units."""
+    sor_k: int = 20
+    """``wild``: neighbours of the statistical outlier removal."""
+    sor_std_ratio: float = 2.0
+    """``wild``: a point is an outlier when its mean neighbour distance exceeds mean + ratio * std."""
+    figures: int = 8
+    """Vehicles with a figure (the first ones, in evaluation order); 0: none."""
+    figure_points: int = 4000
+    """Points drawn per panel of a figure."""
+    instances: tuple[str, ...] = ()
+    """Evaluate only these instance ids (empty: all)."""
+    unit_sphere: bool = False
+    """Score in DeepSDF's unit-sphere units (the paper's): divide every vehicle's points by
+    ``1.03 * max |v|`` of its ground-truth mesh (canonical frame, origin at the box centre); needs
+    ground-truth meshes, also under ``wild``."""
+
+    def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOLS:
+            raise EvaluateError(f"unknown protocol {self.protocol!r}; choose one of {PROTOCOLS}")
+        if self.points < 1 or self.figures < 0 or self.figure_points < 1 or self.sor_k < 1:
+            raise EvaluateError(f"points, figure_points and sor_k must be >= 1 and figures >= 0: {self}")
+        if not self.recall_threshold > 0:
+            raise EvaluateError(f"recall_threshold must be > 0, got {self.recall_threshold}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["instances"] = list(self.instances)
+        return d
+
+
+@dataclass(frozen=True)
+class MethodMeshes:
+    """The mesh files of one method."""
+
+    name: str
+    """Method name."""
+    folder: Path
+    """The folder the meshes are in."""
+    meshes: dict[str, list[tuple[int | None, Path]]]
+    """instance id -> its ``(sweep_index or None, file)`` meshes."""
+
+    @property
+    def per_sweep(self) -> bool:
+        """True when the meshes are per sweep (scored by the best sweep)."""
+        return any(k is not None for files in self.meshes.values() for k, _ in files)
+
+
+@dataclass(frozen=True)
+class VehicleScore:
+    """One method on one vehicle (values not x 1e3; squared canonical or unit-sphere units)."""
+
+    method: str
+    """Method name."""
+    instance_id: str
+    """The vehicle."""
+    value: float
+    """CD (synthetic) or ACD (wild) of the chosen mesh."""
+    recall: float | None
+    """``wild``: recall in [0, 1] of the chosen mesh; None for ``synthetic``."""
+    sweep_index: int | None
+    """The chosen (best) sweep of a per-sweep method; None otherwise."""
+    candidates: int
+    """Meshes the choice was made among (1 for a per-vehicle method)."""
+
+
+@dataclass(frozen=True)
+class MethodScore:
+    """One row of ``results.csv``."""
+
+    method: str
+    """Method name."""
+    n: int
+    """Vehicles scored."""
+    mean: float
+    """Mean CD / ACD x 1e3."""
+    median: float
+    """Median CD / ACD x 1e3."""
+    recall: float | None
+    """``wild``: mean recall in percent."""
+    missing: int
+    """Vehicles with ground truth that this method did not reconstruct."""
+    per_sweep: bool
+    """Scored by the best single sweep."""
+
+
+@dataclass
+class EvalResult:
+    """What :func:`evaluate` computed and wrote."""
+
+    protocol: str
+    """The protocol used."""
+    methods: list[MethodScore] = field(default_factory=list)
+    """One summary per method, in input order."""
+    vehicles: list[VehicleScore] = field(default_factory=list)
+    """Per vehicle and method."""
+    instances: list[str] = field(default_factory=list)
+    """The vehicles all methods were compared on."""
+    files: dict[str, Path] = field(default_factory=dict)
+    """``results_csv``, ``results_md``, ``per_vehicle_csv``, ``report`` and ``figures`` paths."""
+
+
+# -- inputs ----------------------------------------------------------------------------------------
+def list_meshes(name: str, folder: str | Path) -> MethodMeshes:
+    """The meshes of one method folder (``meshing.json`` when present, else the file names).
+
+    ``folder`` may be the meshes folder or a method folder holding ``meshes/``.
+
+    Raises:
+        EvaluateError: a missing folder, or one without meshes.
+    """
+    root = Path(folder)
+    if (root / "meshes").is_dir() and not (root / "meshing.json").is_file():
+        root = root / "meshes"
+    if not root.is_dir():
+        raise EvaluateError(f"method {name!r}: {root} is not a folder")
+    meshes: dict[str, list[tuple[int | None, Path]]] = {}
+    report = root / "meshing.json"
+    if report.is_file():
+        try:
+            records = json.loads(report.read_text())["meshes"]
+        except (OSError, json.JSONDecodeError, KeyError) as exc:
+            raise EvaluateError(f"{report}: unreadable meshing record: {exc}") from None
+        for r in records:
+            if r.get("file") is None:
+                log.warning("method %s: %s (sweep %s) has no mesh: %s", name, r["instance_id"], r.get("sweep_index"), r.get("message"))
+                continue
+            path = root / r["file"]
+            if not path.is_file():
+                raise EvaluateError(f"{report} lists {r['file']}, which is missing")
+            meshes.setdefault(r["instance_id"], []).append((r.get("sweep_index"), path))
+    else:
+        for path in sorted(p for p in root.rglob("*") if p.suffix.lower() in MESH_SUFFIXES and p.is_file()):
+            stem = path.relative_to(root).with_suffix("").as_posix()
+            m = _SWEEP_FILE.match(stem)
+            iid, k = (m["id"], int(m["k"])) if m else (stem, None)
+            meshes.setdefault(iid, []).append((k, path))
+    if not meshes:
+        raise EvaluateError(f"method {name!r}: no meshes in {root}")
+    return MethodMeshes(name, root, meshes)
+
+
+def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3) float64, faces (F, 3) int64) of a mesh file, as stored (no processing).
+
+    Raises:
+        EvaluateError: unreadable, or no faces.
+    """
+    import trimesh
+
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many kinds
+        raise EvaluateError(f"{path}: cannot read mesh: {exc}") from None
+    v, f = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+    if len(f) == 0:
+        raise EvaluateError(f"{path}: mesh has no faces")
+    return v, f
+
+
+def _gt_mesh_path(gt: Path, instance_id: str) -> Path | None:
+    for suffix in MESH_SUFFIXES:
+        p = gt / f"{instance_id}{suffix}"
+        if p.is_file():
+            return p
+    return None
+
+
+# -- scoring ---------------------------------------------------------------------------------------
+def score_mesh(gt_points: np.ndarray, mesh_points: np.ndarray, protocol: str, t: float = RECALL_THRESHOLD) -> tuple[float, float | None]:
+    """(CD or ACD, recall or None) of one reconstruction, unscaled.
+
+    Args:
+        gt_points: (N, 3) ground truth: points on the true mesh (synthetic) or the cleaned stacked
+            sweeps (wild), canonical frame.
+        mesh_points: (M, 3) points sampled on the reconstruction, canonical frame.
+        protocol: ``synthetic`` (symmetric Chamfer, no recall) or ``wild`` (ACD and recall at t).
+    """
+    if protocol == "synthetic":
+        return chamfer_distance(gt_points, mesh_points), None
+    d = nearest_sq_distances(gt_points, mesh_points)
+    return float(d.mean()), float((d <= t).mean())
+
+
+def best_single(scores: Sequence[tuple[int | None, float, float | None]]) -> tuple[int | None, float, float | None]:
+    """The ``(sweep_index, value, recall)`` with the lowest value (ties: the first)."""
+    if not scores:
+        raise ValueError("best_single needs at least one score")
+    return min(scores, key=lambda s: s[1])
+
+
+def _stacked_sweeps(sweeps: Path, wanted: set[str] | None) -> dict[str, list[np.ndarray]]:
+    from mvdeepsdf.sweeps_io import SweepReader
+
+    out: dict[str, list[np.ndarray]] = {}
+    for vehicle in SweepReader(sweeps).vehicles():
+        if wanted is None or vehicle.instance_id in wanted:
+            out[vehicle.instance_id] = [s.points for s in vehicle.sweeps]
+    return out
+
+
+def evaluate(
+    methods: Mapping[str, str | Path] | Sequence[tuple[str, str | Path]],
+    out: str | Path,
+    config: EvalConfig | None = None,
+    *,
+    gt_meshes: str | Path | None = None,
+    sweeps: str | Path | None = None,
+) -> EvalResult:
+    """Score every method's meshes and write the tables and figures (module docstring).
+
+    Args:
+        methods: method name -> meshes folder, in the order of the output rows.
+        out: output folder (created).
+        config: protocol and sampling; defaults to :class:`EvalConfig`'s (synthetic).
+        gt_meshes: folder of ground-truth ``<instance_id>.ply`` (needed by ``synthetic``).
+        sweeps: sweep folder (needed by ``wild``; for ``synthetic`` only drawn in the figures).
+
+    Returns:
+        An :class:`EvalResult`.
+
+    Raises:
+        EvaluateError: a missing input, no vehicle that every method reconstructed and that has
+            ground truth, or duplicate method names.
+    """
+    config = config or EvalConfig()
+    items = list(methods.items()) if isinstance(methods, Mapping) else list(methods)
+    if not items:
+        raise EvaluateError("no methods to evaluate")
+    names = [n for n, _ in items]
+    if len(set(names)) != len(names):
+        raise EvaluateError(f"method names given twice: {sorted({n for n in names if names.count(n) > 1})}")
+    listed = [list_meshes(n, f) for n, f in items]
+    if config.protocol == "synthetic":
+        if gt_meshes is None:
+            raise EvaluateError("the synthetic protocol needs --gt-meshes (a folder of <instance_id>.ply)")
+        gt = Path(gt_meshes)
+        if not gt.is_dir():
+            raise EvaluateError(f"{gt}: no such ground-truth mesh folder")
+    elif sweeps is None:
+        raise EvaluateError("the wild protocol needs --sweeps (the ground truth is the stacked sweeps)")
+    if config.unit_sphere:
+        if gt_meshes is None or not Path(gt_meshes).is_dir():
+            raise EvaluateError("unit-sphere units need the ground-truth meshes (--gt-meshes) for each vehicle's scale")
+        gt = Path(gt_meshes)
+
+    union = sorted({i for m in listed for i in m.meshes})
+    if config.instances:
+        union = [i for i in union if i in set(config.instances)]
+    stacked = _stacked_sweeps(Path(sweeps), set(union)) if sweeps is not None else {}
+    if config.protocol == "synthetic" or config.unit_sphere:
+        with_mesh = [i for i in union if _gt_mesh_path(gt, i) is not None]
+    if config.protocol == "synthetic":
+        have_gt = with_mesh
+        lacking = sorted(set(union) - set(have_gt))
+        if lacking:
+            log.warning("no ground-truth mesh in %s for %d vehicle(s), e.g. %s", gt, len(lacking), lacking[:3])
+    else:
+        have_gt = [i for i in union if i in stacked and sum(len(p) for p in stacked[i]) >= 2]
+        if config.unit_sphere:
+            have_gt = [i for i in have_gt if i in set(with_mesh)]
+        lacking = sorted(set(union) - set(have_gt))
+        if lacking:
+            log.warning("no sweeps (with >= 2 points) in %s for %d vehicle(s), e.g. %s", sweeps, len(lacking), lacking[:3])
+    common = [i for i in have_gt if all(i in m.meshes for m in listed)]
+    if not common:
+        raise EvaluateError(
+            f"no vehicle has ground truth and a mesh from every method ({len(have_gt)} with ground truth; "
+            f"methods: {', '.join(f'{m.name} ({len(m.meshes)})' for m in listed)})"
+        )
+    for m in listed:
+        lost = sum(i not in m.meshes for i in have_gt)
+        if lost:
+            log.warning("method %s lacks %d of %d vehicles with ground truth; compared on the %d all methods have",
+                        m.name, lost, len(have_gt), len(common))
+
+    result = EvalResult(protocol=config.protocol, instances=common)
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    draw = set(common[: config.figures])
+    panels: dict[str, dict[str, Any]] = {}
+    for n_done, iid in enumerate(common, start=1):
+        gt_mesh = load_mesh(_gt_mesh_path(gt, iid)) if config.protocol == "synthetic" or config.unit_sphere else None
+        scale = 1.03 * float(np.linalg.norm(gt_mesh[0], axis=1).max()) if config.unit_sphere else 1.0
+        if config.protocol == "synthetic":
+            gt_points = sample_surface(*gt_mesh, n=config.points, seed=config.seed) / scale
+        else:
+            raw = np.concatenate(stacked[iid]).astype(np.float64)
+            gt_points = statistical_outlier_removal(raw, k=config.sor_k, std_ratio=config.sor_std_ratio) / scale
+        if iid in draw:
+            panels[iid] = {"gt": gt_points, "sweeps": stacked.get(iid), "methods": {}}
+        for m in listed:
+            scores, clouds = [], {}
+            for k, path in m.meshes[iid]:
+                pts = sample_surface(*load_mesh(path), n=config.points, seed=config.seed + 1) / scale
+                value, rec = score_mesh(gt_points, pts, config.protocol, config.recall_threshold)
+                scores.append((k, value, rec))
+                clouds[k] = pts
+            k, value, rec = best_single(scores)
+            result.vehicles.append(VehicleScore(m.name, iid, value, rec, k, len(scores)))
+            if iid in draw:
+                panels[iid]["methods"][m.name] = (clouds[k], value, rec, k)
+        log.info("evaluated %d / %d: %s", n_done, len(common), iid)
+
+    for m in listed:
+        rows = [v for v in result.vehicles if v.method == m.name]
+        values = np.array([v.value for v in rows])
+        recall = None if config.protocol == "synthetic" else 100.0 * float(np.mean([v.recall for v in rows]))
+        result.methods.append(MethodScore(
+            method=m.name, n=len(rows), mean=SCALE * float(values.mean()), median=SCALE * float(np.median(values)),
+            recall=recall, missing=sum(i not in m.meshes for i in have_gt), per_sweep=m.per_sweep,
+        ))
+
+    result.files = _write(result, out_dir, config, listed, panels, gt_meshes, sweeps)
+    return result
+
+
+# -- outputs ---------------------------------------------------------------------------------------
+def _csv(rows: list[dict[str, Any]], fields: list[str]) -> bytes:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    return buf.getvalue().encode()
+
+
+def results_markdown(result: EvalResult, config: EvalConfig | None = None) -> str:
+    """The results as a Markdown table shaped like the paper's (x 1e3; lower is better)."""
+    config = config or EvalConfig(protocol=result.protocol)
+    lines = [f"# Reconstruction results ({result.protocol} protocol)", ""]
+    units = ("squared unit-sphere units (DeepSDF's normalisation: 1.03 x the farthest ground-truth vertex is 1)"
+             if config.unit_sphere else "squared canonical units (largest half-extent 1)")
+    if result.protocol == "synthetic":
+        lines += ["| method | CD mean | CD median | n |", "| --- | ---: | ---: | ---: |"]
+        for m in result.methods:
+            lines.append(f"| {METHOD_TITLES.get(m.method, m.method)} | {m.mean:.2f} | {m.median:.2f} | {m.n} |")
+        note = (f"Chamfer distance x 1e3 (lower is better): {config.points} points on each mesh, the sum of the two "
+                "directions' mean squared nearest-neighbour distances, in " + units + ".")
+    else:
+        lines += ["| method | ACD mean | ACD median | recall (%) | n |", "| --- | ---: | ---: | ---: | ---: |"]
+        for m in result.methods:
+            lines.append(f"| {METHOD_TITLES.get(m.method, m.method)} | {m.mean:.2f} | {m.median:.2f} | {m.recall:.2f} | {m.n} |")
+        note = (f"ACD x 1e3 (lower is better): mean squared distance from the stacked sweeps (outliers removed, k = "
+                f"{config.sor_k}, std ratio {config.sor_std_ratio:g}) to {config.points} points on the reconstruction, "
+                f"in {units}; recall: share of those points within squared distance {config.recall_threshold:g}.")
+    lines += ["", note, f"Compared on the same {len(result.instances)} vehicles; per-sweep methods are scored by their "
+              "best single sweep.", ""]
+    return "\n".join(lines)
+
+
+def _write(result: EvalResult, out: Path, config: EvalConfig, listed: list[MethodMeshes], panels: dict[str, dict[str, Any]],
+           gt_meshes: str | Path | None, sweeps: str | Path | None) -> dict[str, Path]:
+    files: dict[str, Path] = {}
+    wild = result.protocol == "wild"
+    units = "unit_sphere" if config.unit_sphere else "canonical"
+    if wild:
+        fields = ["method", "acd_mean", "acd_median", "recall", "n", "missing", "per_sweep", "protocol", "units"]
+        rows = [{"method": m.method, "acd_mean": f"{m.mean:.6g}", "acd_median": f"{m.median:.6g}", "recall": f"{m.recall:.6g}",
+                 "n": m.n, "missing": m.missing, "per_sweep": m.per_sweep, "protocol": "wild", "units": units} for m in result.methods]
+    else:
+        fields = ["method", "cd_mean", "cd_median", "n", "missing", "per_sweep", "protocol", "units"]
+        rows = [{"method": m.method, "cd_mean": f"{m.mean:.6g}", "cd_median": f"{m.median:.6g}", "n": m.n,
+                 "missing": m.missing, "per_sweep": m.per_sweep, "protocol": "synthetic", "units": units} for m in result.methods]
+    files["results_csv"] = out / "results.csv"
+    atomic_bytes(files["results_csv"], _csv(rows, fields))
+    key = "acd" if wild else "cd"
+    vfields = ["method", "instance_id", key, "recall", "sweep_index", "candidates"]
+    vrows = [{"method": v.method, "instance_id": v.instance_id, key: f"{SCALE * v.value:.6g}",
+              "recall": "" if v.recall is None else f"{100 * v.recall:.6g}",
+              "sweep_index": "" if v.sweep_index is None else v.sweep_index, "candidates": v.candidates} for v in result.vehicles]
+    files["per_vehicle_csv"] = out / "per_vehicle.csv"
+    atomic_bytes(files["per_vehicle_csv"], _csv(vrows, vfields))
+    files["results_md"] = out / "results.md"
+    atomic_bytes(files["results_md"], results_markdown(result, config).encode())
+    if panels:
+        files["figures"] = out / "figures"
+        for iid, panel in panels.items():
+            _figure(files["figures"] / f"{iid.replace('/', '__')}.png", iid, panel, [m.name for m in listed], config)
+    files["report"] = out / "evaluation.json"
+    atomic_json(files["report"], {
+        "created_by": f"mvdeepsdf {__version__} evaluate",
+        "config": config.to_dict(),
+        "methods": {m.name: str(m.folder) for m in listed},
+        "gt_meshes": None if gt_meshes is None else str(gt_meshes),
+        "sweeps": None if sweeps is None else str(sweeps),
+        "instances": result.instances,
+        "results": [dataclasses.asdict(m) for m in result.methods],
+    })
+    log.info("wrote %s", ", ".join(str(p) for p in files.values()))
+    return files
+
+
+def _figure(path: Path, instance_id: str, panel: dict[str, Any], names: list[str], config: EvalConfig) -> None:
+    """One row of 3D scatter panels: the sweeps, each method's (best) mesh, the ground truth."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(0)
+
+    def sub(p: np.ndarray) -> np.ndarray:
+        return p if len(p) <= config.figure_points else p[rng.choice(len(p), config.figure_points, replace=False)]
+
+    cols = [("sweeps", None)] if panel["sweeps"] else []
+    cols += [(n, panel["methods"][n]) for n in names] + [("ground truth", None)]
+    lim = 1.05 * float(np.abs(panel["gt"]).max())  # every panel on the ground truth's scale
+    fig = plt.figure(figsize=(2.6 * len(cols), 2.9))
+    for c, (title, data) in enumerate(cols):
+        ax = fig.add_subplot(1, len(cols), c + 1, projection="3d")
+        if title == "sweeps":
+            for k, pts in enumerate(panel["sweeps"]):
+                p = sub(np.asarray(pts))
+                ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=0.6, color=plt.cm.tab10(k % 10), depthshade=False)
+            ax.set_title(f"{len(panel['sweeps'])} sweeps", fontsize=9)
+        else:
+            p = sub(panel["gt"] if data is None else data[0])
+            ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=0.4, c=p[:, 2], cmap="viridis", depthshade=False)
+            if data is None:
+                ax.set_title("ground truth" + (" (stacked sweeps)" if config.protocol == "wild" else ""), fontsize=9)
+            else:
+                _, value, rec, k = data
+                label = METHOD_TITLES.get(title, title) + ("" if k is None else f" [sweep {k}]")
+                metric = ("ACD" if config.protocol == "wild" else "CD") + f" {SCALE * value:.2f}"
+                ax.set_title(f"{label}\n{metric}" + ("" if rec is None else f", recall {100 * rec:.1f} %"), fontsize=8)
+        ax.set_xlim(-lim, lim), ax.set_ylim(-lim, lim), ax.set_zlim(-lim, lim)
+        ax.set_box_aspect((1, 1, 1))
+        ax.view_init(elev=20, azim=-60)
+        ax.set_axis_off()
+    fig.suptitle(instance_id, fontsize=10, y=0.99)
+    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.8, wspace=0)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_bytes(path, buf.getvalue())

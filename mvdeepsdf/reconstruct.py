@@ -1,0 +1,440 @@
+"""``mvdeepsdf reconstruct``: sweeps -> one latent and one mesh per vehicle, per method.
+
+Inputs: a sweep folder (``pcgen render``), the decoder run (``mvdeepsdf train-decoder``), one or
+more MV-DeepSDF runs (``mvdeepsdf train``), and optionally the per-sweep latents
+(``mvdeepsdf fit-latents``; fitted on the way with the ``fast`` protocol when not given) and the
+stacked latents (``fit-latents --stacked``). Every method is reconstructed on the same vehicles,
+so :mod:`mvdeepsdf.evaluate` compares them like for like.
+
+Methods (the names are the ``method`` column of the evaluation):
+
+- ``<name>`` for each MV-DeepSDF run (default name ``mvdeepsdf``): the set network's predicted
+  latent per vehicle (latents kind ``predicted``), decoded to one mesh.
+- ``mean_latent``: the mean of the vehicle's per-sweep latents (the paper's non-learning baseline;
+  kind ``predicted``, protocol ``mean_latent``).
+- ``deepsdf_best_single``: one mesh per sweep from the per-sweep latents (``<id>_sweep<k>.ply``);
+  the evaluation scores the vehicle by its best sweep.
+- ``deepsdf_stacked``: one mesh per vehicle from the stacked latents (DeepSDF+MS).
+
+Output layout (all files atomic; ``reconstruct.json`` written last)::
+
+    OUT/reconstruct.json              config, decoder id, vehicles, methods (name, kind, folders)
+    OUT/sweep_latents/                per-sweep latents, when fitted here
+    OUT/<method>/latents/             latents folder (not for deepsdf_best_single / _stacked)
+    OUT/<method>/meshes/              <instance_id>.ply (or _sweep<k>.ply) + meshing.json
+
+All geometry is in the canonical vehicle frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import re
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from data_manifests.manifest import ManifestError
+from mvdeepsdf import __version__
+from mvdeepsdf.fitting import PROTOCOLS, FitJobConfig, run_fit_job
+from mvdeepsdf.latent_shards import LatentTable, read_latents, write_latents
+from mvdeepsdf.mesh_job import MeshJobConfig, MeshRecord, mesh_latents
+from mvdeepsdf.meshing import MESH_FORMATS, MeshingConfig
+from mvdeepsdf.runs import load_decoder, resolve_device
+from mvdeepsdf.set_data import SweepSetDataset, VehicleSet, collate_sets
+from mvdeepsdf.train_mv import load_mv_model
+from mvdeepsdf.tracking import atomic_json
+
+__all__ = [
+    "BASELINES",
+    "RECONSTRUCT_FILE",
+    "ReconstructError",
+    "ModelSpec",
+    "ReconstructConfig",
+    "MethodOutput",
+    "ReconstructResult",
+    "parse_named",
+    "model_specs",
+    "reconstruct",
+    "read_reconstruction",
+]
+
+log = logging.getLogger(__name__)
+
+BASELINES = ("deepsdf_best_single", "deepsdf_stacked", "mean_latent")
+"""Baseline method names :func:`reconstruct` knows (``deepsdf_stacked`` needs stacked latents)."""
+RECONSTRUCT_FILE = "reconstruct.json"
+"""The record of a reconstruction, written last in its output folder."""
+DEFAULT_MODEL_NAME = "mvdeepsdf"
+"""Method name of an MV-DeepSDF run given without a name."""
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
+
+
+class ReconstructError(ValueError):
+    """Inputs of a reconstruction that do not fit together; the message names the folder."""
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """One MV-DeepSDF run to reconstruct with."""
+
+    name: str
+    """Method name (a folder name in the output and the ``method`` of the evaluation)."""
+    run: Path
+    """MV-DeepSDF run folder (holds ``model.pt``; its ``config.json`` gives points per sweep)."""
+
+
+def parse_named(value: str, default_name: str) -> tuple[str, Path]:
+    """``"NAME=PATH"`` -> (NAME, PATH); a bare ``"PATH"`` (or an existing path holding ``=``) -> (default_name, PATH)."""
+    if "=" in value and not Path(value).exists():
+        name, path = value.split("=", 1)
+        if not _NAME.match(name):
+            raise ReconstructError(f"{value!r}: method name {name!r} must be letters, digits, '_', '.', '+' or '-'")
+        return name, Path(path)
+    return default_name, Path(value)
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """Everything ``mvdeepsdf reconstruct`` needs."""
+
+    sweeps: Path
+    """Sweep data set folder (``pcgen render`` output)."""
+    decoder: Path
+    """Decoder run folder (``decoder.pt``; the MV runs were trained on its latents)."""
+    out: Path
+    """Output folder (layout in the module docstring)."""
+    models: tuple[ModelSpec, ...] = ()
+    """MV-DeepSDF runs, each a method; names must be unique and not a baseline's."""
+    latents: Path | None = None
+    """Per-sweep latents folder (kind ``sweep``); None: fit them into ``OUT/sweep_latents``."""
+    stacked_latents: Path | None = None
+    """Stacked latents folder (kind ``stacked``) for ``deepsdf_stacked``; None: that baseline is skipped."""
+    baselines: tuple[str, ...] = BASELINES
+    """Baselines to produce (a subset of :data:`BASELINES`)."""
+    resolution: int = 128
+    """Marching-cubes grid points per axis over [-bound, bound]^3."""
+    bound: float = 1.05
+    """Half-size of the meshing cube, canonical units."""
+    file_format: str = "ply"
+    """Mesh file format: ``ply`` or ``obj``."""
+    split: str | None = None
+    """Reconstruct only vehicles of this sweep split (None: all)."""
+    instances: tuple[str, ...] = ()
+    """Reconstruct only these instance ids (empty: all)."""
+    max_sweeps: int | None = None
+    """Use at most this many sweeps per vehicle (None: each MV run's training setting, else all)."""
+    points_per_sweep: int | None = None
+    """FPS points per sweep (None: each MV run's training setting, else 256)."""
+    fit_protocol: str = "fast"
+    """Protocol for fitting missing per-sweep latents."""
+    batch: int = 16
+    """Vehicles per MV-DeepSDF forward pass (and latents per fitting batch)."""
+    device: str = "auto"
+    """``auto``, ``cpu`` or ``cuda[:i]``."""
+    seed: int = 0
+    """Seed of latent fitting and of nothing else (prediction and meshing are deterministic)."""
+
+    def __post_init__(self) -> None:
+        names = [m.name for m in self.models]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ReconstructError(f"MV-DeepSDF method name(s) {dup} given twice; name them NAME=RUN")
+        clash = sorted(set(names) & set(BASELINES))
+        if clash:
+            raise ReconstructError(f"MV-DeepSDF method name(s) {clash} are baseline names")
+        bad = sorted(set(self.baselines) - set(BASELINES))
+        if bad:
+            raise ReconstructError(f"unknown baseline(s) {bad}; baselines: {BASELINES}")
+        if self.file_format not in MESH_FORMATS:
+            raise ReconstructError(f"file_format must be one of {MESH_FORMATS}, got {self.file_format!r}")
+        if self.fit_protocol not in PROTOCOLS:
+            raise ReconstructError(f"unknown fitting protocol {self.fit_protocol!r}; protocols: {', '.join(PROTOCOLS)}")
+        if self.resolution < 2 or self.batch < 1:
+            raise ReconstructError(f"resolution must be >= 2 and batch >= 1: {self.resolution}, {self.batch}")
+        if not self.models and not self.baselines:
+            raise ReconstructError("nothing to reconstruct: give an MV-DeepSDF run (--model) or a baseline")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d = {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
+        d["models"] = [{"name": m.name, "run": str(m.run)} for m in self.models]
+        d["baselines"], d["instances"] = list(self.baselines), list(self.instances)
+        return d
+
+
+@dataclass(frozen=True)
+class MethodOutput:
+    """What one method produced."""
+
+    name: str
+    """Method name."""
+    per_sweep: bool
+    """True: one mesh per sweep (scored by the best sweep); False: one mesh per vehicle."""
+    meshes: Path
+    """Folder of meshes + ``meshing.json``."""
+    latents: Path | None
+    """Latents folder the meshes were decoded from."""
+    records: tuple[MeshRecord, ...] = ()
+    """One record per meshed latent (file None when no surface was found)."""
+
+    @property
+    def empty(self) -> int:
+        """Latents that gave no surface."""
+        return sum(r.file is None for r in self.records)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "per_sweep": self.per_sweep, "meshes": str(self.meshes),
+                "latents": None if self.latents is None else str(self.latents),
+                "meshed": len(self.records), "empty": self.empty}
+
+
+@dataclass
+class ReconstructResult:
+    """What :func:`reconstruct` did."""
+
+    out: Path
+    """The output folder."""
+    instances: list[str] = field(default_factory=list)
+    """Vehicles reconstructed, in sweep-folder order."""
+    methods: list[MethodOutput] = field(default_factory=list)
+    """One entry per method, in output order (MV runs first, then baselines)."""
+    fitted_latents: int = 0
+    """Per-sweep latents fitted by this run (0 when given)."""
+    decoder_id: str = ""
+    """The decoder the latents belong to."""
+    seconds: float = 0.0
+    """Wall time."""
+
+
+def _read(folder: Path, kind: str, decoder_id: str, dim: int) -> LatentTable:
+    try:
+        table = read_latents(folder)
+    except (ManifestError, OSError) as exc:
+        raise ReconstructError(f"{folder}: not a latents folder: {exc}") from None
+    kinds = sorted(set(table.kind))
+    if kinds != [kind]:
+        raise ReconstructError(f"{folder}: latents of kind(s) {kinds}, expected only {kind!r}")
+    if table.latents.shape[1] != dim:
+        raise ReconstructError(f"{folder}: latents have size {table.latents.shape[1]}, the decoder expects {dim}")
+    others = sorted(set(table.decoder_ids) - {decoder_id})
+    if others:
+        raise ReconstructError(f"{folder}: latents were fitted against decoder {others[0]}, not {decoder_id}")
+    return table
+
+
+def _run_settings(spec: ModelSpec) -> dict[str, Any]:
+    path = spec.run / "config.json"
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ReconstructError(f"{path}: unreadable MV-DeepSDF run config: {exc}") from None
+
+
+def _sets(config: ReconstructConfig, latents: Path, points: int, max_sweeps: int | None) -> list[VehicleSet]:
+    data = SweepSetDataset(config.sweeps, latents, None, points_per_sweep=points, split=config.split, max_sweeps=max_sweeps)
+    items = list(data)
+    if config.instances:
+        items = [it for it in items if it.instance_id in set(config.instances)]
+    return items
+
+
+def _mesh(config: ReconstructConfig, name: str, latents: Path, meshes: Path, instances: list[str], kind: str,
+          progress: Callable[[str, int, int], None] | None) -> tuple[MeshRecord, ...]:
+    if not instances:  # an empty filter would mean "every row"
+        return ()
+    job = MeshJobConfig(
+        meshing=MeshingConfig(resolution=config.resolution, bound=config.bound), file_format=config.file_format,
+        instances=tuple(instances), kinds=(kind,), device=config.device,
+    )
+    cb = None if progress is None else (lambda done, total, _name: progress(name, done, total))
+    return tuple(mesh_latents(latents, config.decoder, meshes, job, progress=cb))
+
+
+def reconstruct(
+    config: ReconstructConfig,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> ReconstructResult:
+    """Reconstruct every selected vehicle with every method (see the module docstring).
+
+    Args:
+        config: the job.
+        progress: called as ``progress(stage, done, total)``; stage is ``"fit"`` or a method name.
+
+    Returns:
+        A :class:`ReconstructResult`; ``OUT/reconstruct.json`` holds the same.
+
+    Raises:
+        RunError: a missing decoder or MV-DeepSDF run.
+        SweepDataError: a missing or incomplete sweep folder.
+        ReconstructError: latents of another kind, size or decoder; an MV run with another latent
+            size; no vehicle to reconstruct.
+    """
+    t0 = time.perf_counter()
+    out = Path(config.out)
+    device = resolve_device(config.device)
+    decoder, decoder_id = load_decoder(config.decoder, device="cpu")
+    dim = decoder.config.latent_size
+    del decoder
+    models = []
+    for spec in config.models:
+        model = load_mv_model(spec.run, device=device)
+        if model.config.latent_size != dim:
+            raise ReconstructError(
+                f"{spec.run}: the MV-DeepSDF model predicts latents of size {model.config.latent_size}, "
+                f"the decoder in {config.decoder} expects {dim}"
+            )
+        models.append((spec, model, _run_settings(spec)))
+    stacked = None
+    if "deepsdf_stacked" in config.baselines and config.stacked_latents is not None:
+        stacked = _read(Path(config.stacked_latents), "stacked", decoder_id, dim)
+    elif "deepsdf_stacked" in config.baselines:
+        log.warning("no stacked latents given (fit-latents --stacked): the deepsdf_stacked baseline is skipped")
+
+    result = ReconstructResult(out=out, decoder_id=decoder_id)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / RECONSTRUCT_FILE).unlink(missing_ok=True)  # written again last
+    sweep_latents = Path(config.latents) if config.latents is not None else out / "sweep_latents"
+    if config.latents is None:
+        log.info("fitting per-sweep latents (%s protocol) into %s", config.fit_protocol, sweep_latents)
+        fit = FitJobConfig(
+            sweeps=Path(config.sweeps), decoder=Path(config.decoder), out=sweep_latents,
+            protocol=PROTOCOLS[config.fit_protocol], batch=config.batch, device=config.device, seed=config.seed,
+        )
+        cb = None if progress is None else (lambda done, total: progress("fit", done, total))
+        summary = run_fit_job(fit, on_progress=cb)
+        result.fitted_latents = summary.fitted
+    table = _read(sweep_latents, "sweep", decoder_id, dim)
+
+    cache: dict[tuple[int, int | None], list[VehicleSet]] = {}
+
+    def sets(points: int, max_sweeps: int | None) -> list[VehicleSet]:
+        key = (points, max_sweeps)
+        if key not in cache:
+            cache[key] = _sets(config, sweep_latents, points, max_sweeps)
+        return cache[key]
+
+    base = sets(config.points_per_sweep or 256, config.max_sweeps)
+    if not base:
+        raise ReconstructError(
+            f"{config.sweeps}: no vehicle with sweeps and per-sweep latents in {sweep_latents}"
+            + (f" (split {config.split!r})" if config.split else "") + (f" (instances {list(config.instances)})" if config.instances else "")
+        )
+    if config.instances:
+        missing = sorted(set(config.instances) - {it.instance_id for it in base})
+        if missing:
+            raise ReconstructError(f"{config.sweeps}: no sweeps with latents for instance(s) {missing}")
+    instances = [it.instance_id for it in base]
+    result.instances = instances
+
+    for spec, model, settings in models:
+        points = config.points_per_sweep or int(settings.get("points_per_sweep") or 256)
+        max_sweeps = config.max_sweeps if config.max_sweeps is not None else settings.get("max_sweeps")
+        items = {it.instance_id: it for it in sets(points, max_sweeps)}
+        ordered = [items[i] for i in instances if i in items]
+        preds = []
+        with torch.no_grad():
+            for a in range(0, len(ordered), config.batch):
+                batch = collate_sets(ordered[a : a + config.batch])
+                preds.append(model(batch.points.to(device), batch.latents.to(device), batch.lengths.to(device)).float().cpu().numpy())
+        folder = out / spec.name
+        lat_dir = folder / "latents"
+        write_latents(
+            lat_dir, [it.instance_id for it in ordered], np.concatenate(preds), decoder_id=decoder_id,
+            protocol=f"mvdeepsdf:{spec.name}", kind="predicted",
+            sweep_index=[None] * len(ordered), iterations=None,
+            config={"method": spec.name, "run": str(spec.run), "points_per_sweep": points, "max_sweeps": max_sweeps,
+                    "sweep_latents": str(sweep_latents), "net": model.config.to_dict()},
+            sources=[{"instance_id": it.instance_id, "source": "mvdeepsdf", "sweeps": int(len(it.points))} for it in ordered],
+            created_by=f"mvdeepsdf {__version__} reconstruct",
+        )
+        records = _mesh(config, spec.name, lat_dir, folder / "meshes", [it.instance_id for it in ordered], "predicted", progress)
+        result.methods.append(MethodOutput(spec.name, False, folder / "meshes", lat_dir, records))
+
+    if "mean_latent" in config.baselines:
+        folder = out / "mean_latent"
+        lat_dir = folder / "latents"
+        write_latents(
+            lat_dir, instances, np.stack([it.latents.mean(axis=0) for it in base]), decoder_id=decoder_id,
+            protocol="mean_latent", kind="predicted", sweep_index=[None] * len(base),
+            config={"method": "mean_latent", "sweep_latents": str(sweep_latents), "max_sweeps": config.max_sweeps},
+            sources=[{"instance_id": it.instance_id, "source": "mean_latent", "sweeps": int(len(it.latents))} for it in base],
+            created_by=f"mvdeepsdf {__version__} reconstruct",
+        )
+        records = _mesh(config, "mean_latent", lat_dir, folder / "meshes", instances, "predicted", progress)
+        result.methods.append(MethodOutput("mean_latent", False, folder / "meshes", lat_dir, records))
+
+    if "deepsdf_best_single" in config.baselines:
+        have = set(table.instance_ids)
+        chosen = [i for i in instances if i in have]
+        folder = out / "deepsdf_best_single"
+        records = _mesh(config, "deepsdf_best_single", sweep_latents, folder / "meshes", chosen, "sweep", progress)
+        result.methods.append(MethodOutput("deepsdf_best_single", True, folder / "meshes", sweep_latents, records))
+
+    if stacked is not None:
+        have = set(stacked.instance_ids)
+        chosen = [i for i in instances if i in have]
+        lacking = len(instances) - len(chosen)
+        if lacking:
+            log.warning("%s: no stacked latent for %d of %d vehicles", config.stacked_latents, lacking, len(instances))
+        if chosen:
+            folder = out / "deepsdf_stacked"
+            records = _mesh(config, "deepsdf_stacked", Path(config.stacked_latents), folder / "meshes", chosen, "stacked", progress)
+            result.methods.append(MethodOutput("deepsdf_stacked", False, folder / "meshes", Path(config.stacked_latents), records))
+
+    result.seconds = time.perf_counter() - t0
+    atomic_json(out / RECONSTRUCT_FILE, {
+        "created_by": f"mvdeepsdf {__version__} reconstruct",
+        "config": config.to_dict(),
+        "decoder_id": decoder_id,
+        "device": str(device),
+        "sweep_latents": str(sweep_latents),
+        "fitted_latents": result.fitted_latents,
+        "instances": instances,
+        "methods": [m.to_dict() for m in result.methods],
+        "seconds": round(result.seconds, 3),
+    })
+    log.info("reconstructed %d vehicles with %d methods into %s", len(instances), len(result.methods), out)
+    return result
+
+
+def read_reconstruction(folder: str | Path) -> list[tuple[str, Path]]:
+    """``(method name, meshes folder)`` of every method in a :func:`reconstruct` output folder.
+
+    Raises:
+        ReconstructError: no complete ``reconstruct.json`` there.
+    """
+    path = Path(folder) / RECONSTRUCT_FILE
+    if not path.is_file():
+        raise ReconstructError(f"{path}: not a finished reconstruction (written by `mvdeepsdf reconstruct`)")
+    try:
+        data = json.loads(path.read_text())
+        methods = [(m["name"], Path(m["meshes"])) for m in data["methods"]]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ReconstructError(f"{path}: unreadable reconstruction record: {exc}") from None
+    # Meshes live in FOLDER/<method>/meshes; prefer that, so a moved or relative folder still works.
+    root = Path(folder)
+    return [(name, root / name / "meshes" if (root / name / "meshes").is_dir() else meshes) for name, meshes in methods]
+
+
+def model_specs(models: Sequence[str]) -> tuple[ModelSpec, ...]:
+    """``--model`` values (``RUN`` or ``NAME=RUN``) -> specs.
+
+    A bare first run is named ``mvdeepsdf``, a later bare run after its folder (``runs/mv_vdc`` ->
+    ``mv_vdc``).
+    """
+    specs = []
+    for i, value in enumerate(models):
+        fallback = Path(value).name if i and _NAME.match(Path(value).name or "") else f"{DEFAULT_MODEL_NAME}_{i}"
+        name, run = parse_named(value, DEFAULT_MODEL_NAME if i == 0 else fallback)
+        specs.append(ModelSpec(name, run))
+    return tuple(specs)
