@@ -1,10 +1,11 @@
-# Set-up and the two front-door commands: `make demo` (the main job) and `make test`.
+# Set-up and the two front-door commands: `make demo` (the main job: the end-to-end pipeline, preset ci) and `make test`.
 # Each builds .venv on first use: the system library open3d needs, torch's CPU wheel, the package.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-OUT ?= out/demo
+OUT ?= out/ci
+PRESET ?= ci
 
 .PHONY: install demo test bench clean
 
@@ -20,7 +21,7 @@ $(STAMP): pyproject.toml Makefile
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m pipelines demo --out $(OUT)
+	$(PY) -m pipelines run --preset $(PRESET) --out $(OUT)
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -1,3 +1,19 @@
 """End-to-end jobs composing pcgen and mvdeepsdf, with presets."""
 
-__all__: list[str] = []
+from pipelines.presets import PIPELINE_PRESETS, PipelineConfig, pipeline_preset
+from pipelines.run import PipelineError, PipelineResult, StageRecord, run_pipeline
+from pipelines.stages import STAGE_NAMES, STAGES, Stage, StageError
+
+__all__ = [
+    "PIPELINE_PRESETS",
+    "PipelineConfig",
+    "pipeline_preset",
+    "PipelineError",
+    "PipelineResult",
+    "StageRecord",
+    "run_pipeline",
+    "STAGE_NAMES",
+    "STAGES",
+    "Stage",
+    "StageError",
+]

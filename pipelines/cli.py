@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
@@ -21,6 +21,45 @@ def demo(
 
     code = run_demo(out, dataset, workers)
     raise typer.Exit(code)
+
+
+@app.command()
+def run(
+    out: Annotated[Path, typer.Option("--out", help="Run folder: every stage's outputs, pipeline.json, report/.")],
+    preset: Annotated[str, typer.Option(help="Pipeline preset: ci (minutes on 2 cores), cpu (about an hour), paper (GPU).")] = "ci",
+    until: Annotated[Optional[str], typer.Option(help="Stop after this stage (split, render, meshes, sdf, decoder, latents, train_mv, reconstruct, evaluate, report).")] = None,
+    dataset: Annotated[Optional[str], typer.Option(help="Dataset definition (name or .toml) instead of the preset's.")] = None,
+    device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda (default: the preset's).")] = None,
+    workers: Annotated[Optional[int], typer.Option(help="Worker processes of the render and SDF jobs (default: the preset's).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="torch CPU threads, 0: torch's default (default: the preset's).")] = None,
+) -> None:
+    """Run the whole pipeline (split, render, meshes, SDF, decoder, latents, MV-DeepSDF, reconstruct, evaluate, report).
+
+    A stage whose outputs exist for the same config is skipped; a failed stage is named and the exit code is 1.
+    """
+    import logging
+
+    from pipelines.presets import pipeline_preset
+    from pipelines.run import PipelineError, run_pipeline
+
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("pipelines").setLevel(logging.INFO)
+    overrides = {"dataset": dataset, "device": device, "workers": workers, "threads": threads}
+    try:
+        config = pipeline_preset(preset, **{k: v for k, v in overrides.items() if v is not None})
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    try:
+        result = run_pipeline(config, out, until=until)
+    except PipelineError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    ran = ", ".join(result.ran) or "nothing (all stages complete)"
+    typer.echo(f"pipeline {preset} -> {out}: ran {ran} in {result.seconds:.1f} s", err=True)
 
 
 @app.callback()

@@ -1,0 +1,132 @@
+"""Presets of the end-to-end pipeline: one frozen config per machine size, in a registry.
+
+``ci`` runs in minutes on 2 CPU cores (the README's main command), ``cpu`` in about an hour on
+2 cores (the run whose numbers the README reports), ``paper`` uses the reference sizes (a GPU
+job). Variants come from :func:`pipeline_preset` with overrides (``dataclasses.replace``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["PipelineConfig", "PIPELINE_PRESETS", "pipeline_preset"]
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Everything one end-to-end run depends on (saved as DIR/pipeline.json)."""
+
+    name: str
+    """Preset name (recorded only)."""
+    dataset: str = "procedural_default"
+    """Dataset definition (name in ``data_manifests/datasets/`` or a .toml path): meshes, LiDAR, sweeps, splits."""
+    vdc: bool = True
+    """Also render virtual-depth-camera sweeps and train the ``mvdeepsdf_vdc`` model on them."""
+    sdf_samples: int = 250_000
+    """SDF samples per training mesh (DeepSDF's reference: about 500k)."""
+    decoder_preset: str = "cpu"
+    """Training preset of ``mvdeepsdf.train_decoder.TRAIN_PRESETS`` (decoder architecture and schedule)."""
+    decoder_epochs: int | None = None
+    """Decoder epochs; None: the training preset's."""
+    decoder_samples_per_shape: int | None = None
+    """SDF samples per shape per epoch; None: the training preset's."""
+    fit_protocol: str = "fast"
+    """Latent-fitting protocol of ``mvdeepsdf.fitting.PROTOCOLS``."""
+    fit_iterations: int | None = None
+    """Cap on the fitting iterations per latent; None: the protocol's."""
+    fit_batch: int = 16
+    """Latents optimised together."""
+    mv_epochs: int = 20
+    """MV-DeepSDF epochs (the paper: 20)."""
+    mv_lr: float = 1e-5
+    """MV-DeepSDF Adam learning rate (the paper: 1e-5)."""
+    mv_feature_size: int = 1024
+    """PCN global feature size (the paper: 1024)."""
+    mv_first_width: int = 256
+    """PCN first-stage width (the paper: 256)."""
+    mv_points: int = 256
+    """FPS points per sweep (the paper: 256)."""
+    mv_val_fraction: float = 0.1
+    """Share of the training vehicles held out for MV-DeepSDF's validation loss."""
+    ablations: tuple[str, ...] = ("encoder_only", "multiplicative", "max_pool")
+    """MV-DeepSDF ablation variants trained besides ``full`` (``mvdeepsdf.mvnet.MV_VARIANTS``)."""
+    mesh_resolution: int = 256
+    """Marching-cubes grid points per axis of the reconstructions."""
+    chamfer_points: int = 30_000
+    """Points sampled on each mesh for the Chamfer distance (the paper: 30,000)."""
+    figures: int = 4
+    """Test vehicles drawn in DIR/report/figures (sweeps, every method's mesh, the ground truth)."""
+    workers: int = 2
+    """Worker processes of the render and SDF jobs."""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)."""
+    device: str = "auto"
+    """``auto``, ``cpu`` or ``cuda[:i]`` for training, fitting and meshing."""
+    seed: int = 0
+    """Seed of every stage."""
+
+    def __post_init__(self) -> None:
+        from mvdeepsdf.mvnet import MV_VARIANTS
+
+        if isinstance(self.ablations, str):
+            raise ValueError("ablations must be a tuple of variant names, not a string")
+        bad = sorted((set(self.ablations) - set(MV_VARIANTS)) | ({"full"} & set(self.ablations)))
+        if bad:
+            raise ValueError(f"ablations {bad}: choose among {[v for v in MV_VARIANTS if v != 'full']}")
+        for name in ("sdf_samples", "fit_batch", "mv_epochs", "mv_feature_size", "mv_first_width", "mv_points",
+                     "mesh_resolution", "chamfer_points", "workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.threads < 0 or self.figures < 0:
+            raise ValueError(f"threads and figures must be >= 0, got {self.threads}, {self.figures}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        d = dataclasses.asdict(self)
+        d["ablations"] = list(self.ablations)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PipelineConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error naming them."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown pipeline config field(s) {unknown}; known: {sorted(known)}")
+        d = dict(d)
+        if "ablations" in d:
+            d["ablations"] = tuple(d["ablations"])
+        return cls(**d)
+
+
+PIPELINE_PRESETS: dict[str, PipelineConfig] = {
+    # Minutes on 2 CPU cores: 12 vehicles, the tiny decoder, short schedules, coarse meshes.
+    "ci": PipelineConfig(
+        name="ci", dataset="procedural_ci", sdf_samples=50_000, decoder_preset="tiny", decoder_epochs=150,
+        fit_iterations=80, mv_epochs=30, mv_lr=1e-3, mv_feature_size=128, mv_first_width=64, mv_points=128,
+        mv_val_fraction=0.0, mesh_resolution=64, chamfer_points=10_000, threads=1,
+    ),
+    # About an hour on 2 CPU cores (estimated): 48 vehicles, the CPU decoder with its training preset's
+    # 500 epochs (about 2.3 s each on one core: 20 minutes), about 620 latents to fit (about 10 minutes).
+    "cpu": PipelineConfig(
+        name="cpu", dataset="procedural_cpu", sdf_samples=100_000, decoder_preset="cpu",
+        mv_epochs=40, mv_lr=3e-4, mv_feature_size=512, mv_first_width=128, mv_points=256, mesh_resolution=128,
+        chamfer_points=30_000, threads=1,
+    ),
+    # The reference sizes (a GPU job).
+    "paper": PipelineConfig(
+        name="paper", dataset="procedural_paper", sdf_samples=500_000, decoder_preset="paper", fit_protocol="paper",
+        mv_epochs=20, mv_lr=1e-5, mv_feature_size=1024, mv_first_width=256, mv_points=256, mesh_resolution=256,
+        chamfer_points=30_000,
+    ),
+}
+"""Named pipeline presets; ``python -m pipelines run --preset NAME`` offers these."""
+
+
+def pipeline_preset(name: str, **overrides: Any) -> PipelineConfig:
+    """The preset ``name`` with ``overrides`` applied; raises ``ValueError`` listing the presets."""
+    if name not in PIPELINE_PRESETS:
+        raise ValueError(f"unknown pipeline preset {name!r}; presets: {', '.join(PIPELINE_PRESETS)}")
+    return dataclasses.replace(PIPELINE_PRESETS[name], **overrides)

@@ -1,0 +1,522 @@
+"""The stages of the end-to-end pipeline, each a small function with its inputs and outputs under DIR.
+
+Every stage is a :class:`Stage`: a folder under DIR, the stages it reads from, the part of the
+:class:`~pipelines.presets.PipelineConfig` its outputs depend on (hashed into its stamp), a
+function that writes the folder and a check that the folder holds complete outputs. The runner
+(:mod:`pipelines.run`) decides what to run again.
+
+Folders::
+
+    DIR/split/split.json          instance id -> split, and the resolved dataset definition
+    DIR/sweeps/waymo, vdc/        sweep shards (``pcgen render``), all vehicles
+    DIR/meshes/<id>.ply           ground-truth normalised meshes of the test vehicles
+    DIR/sdf/                      SDF samples of the training vehicles (``pcgen sdf``)
+    DIR/decoder/                  DeepSDF decoder run; decoder/latents = ground-truth latents
+    DIR/latents/sweep, stacked, vdc_sweep/   per-sweep latents (all vehicles) and stacked latents
+    DIR/mv/<method>/              MV-DeepSDF runs: mvdeepsdf, mvdeepsdf_vdc, mvdeepsdf_<ablation>
+    DIR/reconstruct/, DIR/evaluate/, DIR/report/
+    DIR/stages/<stage>.json       the stamps (config hash, status, seconds, summary)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from data_manifests import DatasetDefinition, Manifest, assign_split, load_dataset_definition
+from pipelines.presets import PipelineConfig
+
+__all__ = [
+    "StageError",
+    "RunContext",
+    "Stage",
+    "STAGES",
+    "STAGE_NAMES",
+    "mv_methods",
+]
+
+log = logging.getLogger(__name__)
+
+SPLIT_FILE = "split.json"
+
+
+class StageError(RuntimeError):
+    """A stage cannot run or its outputs are incomplete; the message says why."""
+
+
+@dataclass(frozen=True)
+class RunContext:
+    """One pipeline run: its config and its folder."""
+
+    config: PipelineConfig
+    """The resolved pipeline config."""
+    out: Path
+    """The run folder DIR."""
+
+    def path(self, *parts: str) -> Path:
+        """A path under DIR."""
+        return self.out.joinpath(*parts)
+
+    @property
+    def definition(self) -> DatasetDefinition:
+        """The dataset definition of the run."""
+        return load_dataset_definition(self.config.dataset)
+
+    def splits(self) -> dict[str, str]:
+        """Instance id -> split, as written by the ``split`` stage."""
+        data = json.loads(self.path("split", SPLIT_FILE).read_text())
+        return dict(data["splits"])
+
+    def items(self, split: str | None = None) -> list:
+        """The :class:`~pcgen.meshes.sources.MeshItem` of the run (of one split), sorted by id."""
+        from pcgen.meshes.sources import resolve_meshes
+
+        splits = self.splits()
+        items = resolve_meshes(self.definition.meshes)
+        return [it for it in items if split is None or splits[it.instance_id] == split]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the pipeline."""
+
+    name: str
+    """Stage name (used in messages, ``--until`` and the stamp)."""
+    folder: str
+    """Output folder under DIR (deleted when it holds the outputs of another config)."""
+    deps: tuple[str, ...]
+    """Names of the stages whose outputs this one reads."""
+    config: Callable[[RunContext], dict[str, Any]]
+    """The JSON-ready part of the config this stage's outputs depend on."""
+    run: Callable[[RunContext], dict[str, Any]]
+    """Writes the outputs; returns a small summary recorded in the stamp."""
+    check: Callable[[RunContext], None]
+    """Raises :class:`StageError` unless the outputs are complete."""
+    resumable: bool = True
+    """An interrupted run of the same config continues in the same folder (else it starts afresh)."""
+
+
+# -- helpers --------------------------------------------------------------------------------------
+def _complete(folder: Path) -> Manifest:
+    try:
+        manifest = Manifest.load(folder)
+    except (OSError, ValueError) as exc:
+        raise StageError(f"{folder}: no readable manifest ({exc})") from None
+    if not manifest.is_complete:
+        raise StageError(f"{folder}: manifest status is {manifest.status!r}, not complete")
+    return manifest
+
+
+def _files(*paths: Path) -> None:
+    for p in paths:
+        if not p.is_file():
+            raise StageError(f"{p} is missing")
+
+
+def _every(total: int, parts: int = 10) -> int:
+    return max(1, total // parts)
+
+
+def mv_methods(config: PipelineConfig) -> dict[str, dict[str, str]]:
+    """Method name -> {variant, sweeps, latents} of every MV-DeepSDF model the run trains."""
+    methods = {"mvdeepsdf": {"variant": "full", "sweeps": "waymo", "latents": "sweep"}}
+    if config.vdc:
+        methods["mvdeepsdf_vdc"] = {"variant": "full", "sweeps": "vdc", "latents": "vdc_sweep"}
+    for v in config.ablations:
+        methods[f"mvdeepsdf_{v}"] = {"variant": v, "sweeps": "waymo", "latents": "sweep"}
+    return methods
+
+
+# -- split ----------------------------------------------------------------------------------------
+def _split_config(ctx: RunContext) -> dict[str, Any]:
+    return {"dataset": ctx.definition.to_dict()}
+
+
+def _split_run(ctx: RunContext) -> dict[str, Any]:
+    from pcgen.meshes.sources import resolve_meshes
+
+    definition = ctx.definition
+    items = resolve_meshes(definition.meshes)
+    splits = {it.instance_id: assign_split(it.instance_id, definition) for it in items}
+    counts = {s: sum(v == s for v in splits.values()) for s in sorted(definition.splits)}
+    for needed in ("train", "test"):
+        if not counts.get(needed):
+            raise StageError(f"dataset {definition.name!r} puts no vehicle in the {needed!r} split (counts {counts})")
+    folder = ctx.path("split")
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / f".{SPLIT_FILE}.tmp"
+    tmp.write_text(json.dumps({"dataset": definition.to_dict(), "counts": counts, "splits": splits}, indent=2) + "\n")
+    os.replace(tmp, folder / SPLIT_FILE)
+    log.info("split: %s", ", ".join(f"{k} {v}" for k, v in counts.items()))
+    return {"counts": counts}
+
+
+def _split_check(ctx: RunContext) -> None:
+    _files(ctx.path("split", SPLIT_FILE))
+
+
+# -- render ---------------------------------------------------------------------------------------
+def _render_configs(ctx: RunContext) -> dict[str, Any]:
+    from pcgen.lidar import resolve_lidar
+    from pcgen.poses import PoseConfig
+    from pcgen.render import RenderConfig
+
+    d = ctx.definition
+    poses = PoseConfig(sweeps=d.sweeps_per_instance)
+    configs = {"waymo": RenderConfig(lidar=resolve_lidar(d.lidar), poses=poses, seed=ctx.config.seed)}
+    if ctx.config.vdc:
+        configs["vdc"] = RenderConfig(lidar=resolve_lidar("vdc"), poses=poses, seed=ctx.config.seed)
+    return configs
+
+
+def _render_config(ctx: RunContext) -> dict[str, Any]:
+    return {k: c.to_dict() for k, c in _render_configs(ctx).items()}
+
+
+def _render_run(ctx: RunContext) -> dict[str, Any]:
+    from pcgen.job import render_dataset
+
+    items, splits = ctx.items(), ctx.splits()
+    out = {}
+    for name, config in _render_configs(ctx).items():
+        every = _every(len(items))
+
+        def progress(done: int, total: int, iid: str, name: str = name) -> None:
+            if done % every == 0 or done == total:
+                log.info("render %s: %d/%d vehicles", name, done, total)
+
+        s = render_dataset(items, config, ctx.path("sweeps", name), workers=ctx.config.workers, splits=splits,
+                           on_progress=progress)
+        if s.failures:
+            raise StageError(f"render {name}: {len(s.failures)} vehicles failed, e.g. {s.failures[0]}")
+        out[name] = {"vehicles": s.instances, "sweeps": s.sweeps, "points": s.points}
+    return out
+
+
+def _render_check(ctx: RunContext) -> None:
+    for name in _render_configs(ctx):
+        _complete(ctx.path("sweeps", name))
+
+
+# -- ground-truth meshes --------------------------------------------------------------------------
+def _meshes_config(ctx: RunContext) -> dict[str, Any]:
+    return {"format": "ply", "split": "test"}
+
+
+def _meshes_run(ctx: RunContext) -> dict[str, Any]:
+    from pcgen.meshes.export import export_meshes
+
+    written, failures = export_meshes(ctx.items("test"), ctx.path("meshes"), "ply")
+    if failures:
+        raise StageError(f"{len(failures)} meshes could not be exported, e.g. {failures[0]}")
+    return {"meshes": len(written)}
+
+
+def _meshes_check(ctx: RunContext) -> None:
+    _files(*(ctx.path("meshes", f"{it.instance_id}.ply") for it in ctx.items("test")))
+
+
+# -- SDF samples ----------------------------------------------------------------------------------
+def _sdf_job_config(ctx: RunContext):
+    from pcgen.sdf import SamplingConfig, SdfConfig
+
+    return SdfConfig(sampling=SamplingConfig(num_samples=ctx.config.sdf_samples), seed=ctx.config.seed)
+
+
+def _sdf_run(ctx: RunContext) -> dict[str, Any]:
+    from pcgen.sdf import sdf_dataset
+
+    items = ctx.items("train")
+    every = _every(len(items))
+
+    def progress(done: int, total: int, iid: str) -> None:
+        if done % every == 0 or done == total:
+            log.info("sdf: %d/%d meshes", done, total)
+
+    s = sdf_dataset(items, _sdf_job_config(ctx), ctx.path("sdf"), workers=ctx.config.workers, splits=ctx.splits(),
+                    on_progress=progress)
+    if s.failures:
+        raise StageError(f"{len(s.failures)} meshes failed, e.g. {s.failures[0]}")
+    return {"meshes": s.instances, "samples": s.samples, "inside_fraction": s.inside_fraction}
+
+
+def _sdf_check(ctx: RunContext) -> None:
+    _complete(ctx.path("sdf"))
+
+
+# -- decoder --------------------------------------------------------------------------------------
+def _decoder_train_config(ctx: RunContext):
+    from mvdeepsdf.train_decoder import train_preset
+
+    c = ctx.config
+    overrides: dict[str, Any] = {"splits": ("train",), "seed": c.seed, "device": c.device, "tensorboard": False}
+    if c.decoder_epochs is not None:
+        overrides["epochs"] = c.decoder_epochs
+    if c.decoder_samples_per_shape is not None:
+        overrides["samples_per_shape"] = c.decoder_samples_per_shape
+    return train_preset(c.decoder_preset, **overrides).resolved()
+
+
+def _decoder_config(ctx: RunContext) -> dict[str, Any]:
+    d = _decoder_train_config(ctx).to_dict()
+    for k in ("device", "tensorboard", "checkpoint_every", "chunk_samples"):
+        d.pop(k, None)
+    return d
+
+
+def _decoder_run(ctx: RunContext) -> dict[str, Any]:
+    from mvdeepsdf.train_decoder import CHECKPOINT_FILE, train_decoder
+
+    cfg = _decoder_train_config(ctx)
+    every = _every(cfg.epochs)
+
+    def on_epoch(stats) -> None:
+        if stats.epoch % every == 0 or stats.epoch == stats.epochs:
+            log.info("decoder: epoch %d/%d, loss %.5f", stats.epoch, stats.epochs, stats.loss)
+
+    resume = ctx.path("decoder", CHECKPOINT_FILE).is_file()  # an interrupted run of this config
+    result = train_decoder(ctx.path("sdf"), ctx.path("decoder"), cfg, resume=resume, on_epoch=on_epoch)
+    return {"decoder_id": result.decoder_id, "final_loss": result.final_loss, "shapes": len(result.instance_ids)}
+
+
+def _decoder_check(ctx: RunContext) -> None:
+    from mvdeepsdf.runs import DECODER_FILE
+
+    _files(ctx.path("decoder", DECODER_FILE))
+    _complete(ctx.path("decoder", "latents"))
+
+
+# -- per-sweep and stacked latents ----------------------------------------------------------------
+def _protocol(ctx: RunContext):
+    from mvdeepsdf.fitting import PROTOCOLS
+
+    c = ctx.config
+    p = PROTOCOLS[c.fit_protocol]
+    if c.fit_iterations is not None and c.fit_iterations < p.iterations:
+        p = dataclasses.replace(p, name=f"{p.name}_{c.fit_iterations}", iterations=c.fit_iterations,
+                                min_iterations=min(p.min_iterations, c.fit_iterations))
+    return p
+
+
+def _latent_jobs(ctx: RunContext) -> dict[str, tuple[str, bool]]:
+    """Latents folder -> (sweep folder, stacked)."""
+    jobs = {"sweep": ("waymo", False), "stacked": ("waymo", True)}
+    if ctx.config.vdc:
+        jobs["vdc_sweep"] = ("vdc", False)
+    return jobs
+
+
+def _latents_config(ctx: RunContext) -> dict[str, Any]:
+    return {"protocol": _protocol(ctx).to_dict(), "jobs": {k: list(v) for k, v in _latent_jobs(ctx).items()}}
+
+
+def _latents_run(ctx: RunContext) -> dict[str, Any]:
+    from mvdeepsdf.fitting import FitJobConfig, run_fit_job
+
+    out = {}
+    for name, (sweeps, stacked) in _latent_jobs(ctx).items():
+        state = {"next": 0}
+
+        def progress(done: int, total: int, name: str = name, state: dict = state) -> None:
+            if done >= state["next"] or done == total:
+                log.info("latents %s: %d/%d", name, done, total)
+                state["next"] = done + _every(total)
+
+        config = FitJobConfig(
+            sweeps=ctx.path("sweeps", sweeps), decoder=ctx.path("decoder"), out=ctx.path("latents", name),
+            protocol=_protocol(ctx), stacked=stacked, batch=ctx.config.fit_batch, device=ctx.config.device,
+            seed=ctx.config.seed,
+        )
+        s = run_fit_job(config, on_progress=progress)
+        out[name] = {"latents": s.latents, "vehicles": s.instances, "skipped_sweeps": len(s.failures)}
+    return out
+
+
+def _latents_check(ctx: RunContext) -> None:
+    for name in _latent_jobs(ctx):
+        _complete(ctx.path("latents", name))
+
+
+# -- MV-DeepSDF -----------------------------------------------------------------------------------
+def _mv_train_config(ctx: RunContext, variant: str):
+    from mvdeepsdf.mvnet import MVNetConfig
+    from mvdeepsdf.train_mv import TrainMVConfig
+
+    c = ctx.config
+    dim = _decoder_train_config(ctx).decoder.latent_size
+    net = MVNetConfig(latent_size=dim, feature_size=c.mv_feature_size, first_width=c.mv_first_width, variant=variant)
+    return TrainMVConfig(net=net, epochs=c.mv_epochs, lr=c.mv_lr, points_per_sweep=c.mv_points, train_split="train",
+                         val_fraction=c.mv_val_fraction, seed=c.seed, tensorboard=False)
+
+
+def _mv_config(ctx: RunContext) -> dict[str, Any]:
+    return {m: {**spec, "train": _mv_train_config(ctx, spec["variant"]).to_dict()} for m, spec in mv_methods(ctx.config).items()}
+
+
+def _mv_run(ctx: RunContext) -> dict[str, Any]:
+    from mvdeepsdf.train_mv import train_mv
+
+    out = {}
+    for method, spec in mv_methods(ctx.config).items():
+        cfg = _mv_train_config(ctx, spec["variant"])
+        every = _every(cfg.epochs, 5)
+
+        def on_epoch(e, method: str = method, epochs: int = cfg.epochs) -> None:
+            if e.epoch % every == 0 or e.epoch == epochs:
+                log.info("train %s: epoch %d/%d, train MSE %.4g, val MSE %.4g", method, e.epoch, epochs, e.train_loss, e.val_loss)
+
+        history = train_mv(ctx.path("sweeps", spec["sweeps"]), ctx.path("latents", spec["latents"]),
+                           ctx.path("decoder", "latents"), ctx.path("mv", method), cfg, device=ctx.config.device,
+                           resume=True, on_epoch=on_epoch)
+        if history:
+            out[method] = {"train_loss": history[-1].train_loss, "vehicles": history[-1].vehicles}
+    return out
+
+
+def _mv_check(ctx: RunContext) -> None:
+    from mvdeepsdf.train_mv import MODEL_FILE
+
+    _files(*(ctx.path("mv", m, MODEL_FILE) for m in mv_methods(ctx.config)))
+
+
+# -- reconstruct, evaluate, report ----------------------------------------------------------------
+METHOD_ORDER = ("deepsdf_best_single", "deepsdf_stacked", "mean_latent")
+"""Baseline rows of the results, before the MV-DeepSDF methods (in :func:`mv_methods` order)."""
+
+
+def _reconstruct_job(ctx: RunContext):
+    from mvdeepsdf.reconstruct import ModelSpec, ReconstructConfig
+
+    c = ctx.config
+    # Every model, the VDC-trained one included, reconstructs the test vehicles from the LiDAR sweeps.
+    return ReconstructConfig(
+        sweeps=ctx.path("sweeps", "waymo"), decoder=ctx.path("decoder"), out=ctx.path("reconstruct"),
+        models=tuple(ModelSpec(m, ctx.path("mv", m)) for m in mv_methods(c)),
+        latents=ctx.path("latents", "sweep"), stacked_latents=ctx.path("latents", "stacked"),
+        resolution=c.mesh_resolution, split="test", batch=c.fit_batch, device=c.device, seed=c.seed,
+    )
+
+
+def _reconstruct_config(ctx: RunContext) -> dict[str, Any]:
+    d = _reconstruct_job(ctx).to_dict()
+    for k in ("sweeps", "decoder", "out", "latents", "stacked_latents", "device", "batch"):
+        d.pop(k, None)
+    d["models"] = [m["name"] for m in d["models"]]
+    return d
+
+
+def _reconstruct_run(ctx: RunContext) -> dict[str, Any]:
+    from mvdeepsdf.reconstruct import reconstruct
+
+    state: dict[str, int] = {}
+
+    def progress(method: str, done: int, total: int) -> None:
+        if done >= state.get(method, 0) or done == total:
+            log.info("reconstruct %s: %d/%d meshes", method, done, total)
+            state[method] = done + _every(total, 4)
+
+    result = reconstruct(_reconstruct_job(ctx), progress=progress)
+    empty = {m.name: m.empty for m in result.methods if m.empty}
+    if empty:
+        log.warning("reconstruct: latents without a surface: %s", empty)
+    return {"vehicles": len(result.instances), "methods": [m.name for m in result.methods], "empty": empty}
+
+
+def _reconstruct_check(ctx: RunContext) -> None:
+    from mvdeepsdf.reconstruct import read_reconstruction
+
+    try:
+        methods = dict(read_reconstruction(ctx.path("reconstruct")))
+    except ValueError as exc:
+        raise StageError(str(exc)) from None
+    missing = sorted((set(METHOD_ORDER) | set(mv_methods(ctx.config))) - set(methods))
+    if missing:
+        raise StageError(f"{ctx.path('reconstruct')}: no meshes for method(s) {missing}")
+
+
+def _eval_job(ctx: RunContext):
+    from mvdeepsdf.evaluate import EvalConfig
+
+    c = ctx.config
+    return EvalConfig(protocol="synthetic", points=c.chamfer_points, seed=c.seed, figures=c.figures)
+
+
+def _evaluate_run(ctx: RunContext) -> dict[str, Any]:
+    from mvdeepsdf.evaluate import evaluate
+    from mvdeepsdf.reconstruct import read_reconstruction
+
+    folders = dict(read_reconstruction(ctx.path("reconstruct")))
+    order = [*METHOD_ORDER, *mv_methods(ctx.config)]
+    methods = [(m, folders[m]) for m in order]
+    result = evaluate(methods, ctx.path("evaluate"), _eval_job(ctx), gt_meshes=ctx.path("meshes"),
+                      sweeps=ctx.path("sweeps", "waymo"))
+    for m in result.methods:
+        log.info("evaluate %s: CD x 1e3 mean %.3f, median %.3f (n = %d)", m.method, m.mean, m.median, m.n)
+    return {"vehicles": len(result.instances), "cd_mean": {m.method: round(m.mean, 4) for m in result.methods}}
+
+
+def _evaluate_check(ctx: RunContext) -> None:
+    _files(*(ctx.path("evaluate", f) for f in ("results.csv", "results.md", "per_vehicle.csv")))
+
+
+REPORT_FILES = ("results.csv", "results.md", "per_vehicle.csv")
+"""Files of the evaluation copied into DIR/report/ (with ``figures/``)."""
+
+
+def _report_run(ctx: RunContext) -> dict[str, Any]:
+    import shutil
+
+    src, dst = ctx.path("evaluate"), ctx.path("report")
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in REPORT_FILES:
+        if name != "results.md":  # written below, with the run's stage times
+            shutil.copy2(src / name, dst / name)
+    if (src / "figures").is_dir():
+        shutil.copytree(src / "figures", dst / "figures", dirs_exist_ok=True)
+    stamps = ctx.path("stages")
+    times = []
+    for name in STAGE_NAMES:
+        stamp = stamps / f"{name}.json"
+        seconds = json.loads(stamp.read_text()).get("seconds") if stamp.is_file() else None
+        if seconds is not None:  # this stage (report) is still running
+            times.append((name, seconds))
+    c = ctx.config
+    lines = [src.joinpath("results.md").read_text().rstrip(), "", "## Run", "",
+             f"Preset `{c.name}`, dataset `{c.dataset}` ({json.dumps(json.loads(ctx.path('split', SPLIT_FILE).read_text())['counts'])}); "
+             f"the resolved config is `pipeline.json`.", "", "| stage | seconds |", "| --- | ---: |"]
+    lines += [f"| {n} | {t:.1f} |" for n, t in times]
+    tmp = dst / ".results.md.tmp"
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, dst / "results.md")
+    return {"files": sorted(p.name for p in dst.iterdir())}
+
+
+def _report_check(ctx: RunContext) -> None:
+    _files(*(ctx.path("report", f) for f in REPORT_FILES))
+
+
+STAGES: tuple[Stage, ...] = (
+    Stage("split", "split", (), _split_config, _split_run, _split_check, resumable=False),
+    Stage("render", "sweeps", ("split",), _render_config, _render_run, _render_check),
+    Stage("meshes", "meshes", ("split",), _meshes_config, _meshes_run, _meshes_check, resumable=False),
+    Stage("sdf", "sdf", ("split",), lambda ctx: _sdf_job_config(ctx).to_dict(), _sdf_run, _sdf_check),
+    Stage("decoder", "decoder", ("sdf",), _decoder_config, _decoder_run, _decoder_check),
+    Stage("latents", "latents", ("render", "decoder"), _latents_config, _latents_run, _latents_check),
+    Stage("train_mv", "mv", ("render", "latents", "decoder"), _mv_config, _mv_run, _mv_check),
+    Stage("reconstruct", "reconstruct", ("latents", "train_mv", "decoder"), _reconstruct_config, _reconstruct_run,
+          _reconstruct_check, resumable=False),
+    Stage("evaluate", "evaluate", ("reconstruct", "meshes"), lambda ctx: _eval_job(ctx).to_dict(), _evaluate_run,
+          _evaluate_check, resumable=False),
+    Stage("report", "report", ("evaluate",), lambda ctx: {"files": list(REPORT_FILES)}, _report_run, _report_check,
+          resumable=False),
+)
+"""The stages, in the order they run (every stage comes after the stages it reads)."""
+
+STAGE_NAMES: tuple[str, ...] = tuple(s.name for s in STAGES)
+"""Stage names in run order."""

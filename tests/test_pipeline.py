@@ -1,0 +1,154 @@
+"""The end-to-end pipeline: every stage on a configuration smaller than ``ci``, stage skipping,
+re-running only what a config change touches, a failed stage reported by name, the presets."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import shutil
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from pipelines.cli import app
+from pipelines.presets import PIPELINE_PRESETS, PipelineConfig, pipeline_preset
+from pipelines.run import PIPELINE_FILE, PipelineError, run_pipeline
+from pipelines.stages import STAGE_NAMES
+
+torch.set_num_threads(1)
+
+METHODS = ["deepsdf_best_single", "deepsdf_stacked", "mean_latent", "mvdeepsdf", "mvdeepsdf_vdc", "mvdeepsdf_max_pool"]
+
+DATASET = """
+name = "pipeline_test"
+meshes = "procedural:5"
+lidar = "waymo"
+sweeps_per_instance = 3
+seed = 0
+[splits]
+train = 0.75
+test = 0.25
+"""
+
+
+def _config(tmp_path_factory) -> PipelineConfig:
+    folder = tmp_path_factory.mktemp("dataset")
+    (folder / "pipeline_test.toml").write_text(DATASET)
+    # Smaller than ci: 5 vehicles (3 train, 2 test), 3 sweeps, one ablation, coarse everything.
+    return pipeline_preset(
+        "ci", dataset=str(folder / "pipeline_test.toml"), sdf_samples=20_000, decoder_epochs=40, fit_iterations=30,
+        mv_epochs=3, mv_feature_size=32, mv_first_width=16, mv_points=32, ablations=("max_pool",), mesh_resolution=32,
+        chamfer_points=2000, figures=1, workers=1, threads=1, device="cpu",
+    )
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    config = _config(tmp_path_factory)
+    out = tmp_path_factory.mktemp("pipeline") / "run"
+    result = run_pipeline(config, out)
+    return config, out, result
+
+
+def test_end_to_end_writes_the_report(run):
+    config, out, result = run
+    assert [s.name for s in result.stages] == list(STAGE_NAMES)
+    assert result.ran == STAGE_NAMES
+    with open(out / "report" / "results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["method"] for r in rows] == METHODS
+    for r in rows:
+        assert float(r["cd_mean"]) > 0 and float(r["cd_median"]) > 0 and r["n"] == "2"
+    md = (out / "report" / "results.md").read_text()
+    assert "MV-DeepSDF" in md and "| decoder |" in md
+    assert list((out / "report" / "figures").glob("*.png"))
+    assert PipelineConfig.from_dict(json.loads((out / PIPELINE_FILE).read_text())) == config
+    split = json.loads((out / "split" / "split.json").read_text())
+    assert split["counts"] == {"test": 2, "train": 3}
+    assert len(list((out / "meshes").glob("*.ply"))) == 2
+    for name in STAGE_NAMES:
+        stamp = json.loads((out / "stages" / f"{name}.json").read_text())
+        assert stamp["status"] == "complete" and len(stamp["config_hash"]) == 64
+
+
+def test_second_run_does_no_work(run, caplog):
+    config, out, _ = run
+    mtime = (out / "report" / "results.csv").stat().st_mtime_ns
+    with caplog.at_level("INFO", logger="pipelines"):
+        again = run_pipeline(config, out)
+    assert again.ran == ()
+    assert [s.status for s in again.stages] == ["skipped"] * len(STAGE_NAMES)
+    assert (out / "report" / "results.csv").stat().st_mtime_ns == mtime
+    assert "skipped" in caplog.text
+
+
+def test_a_change_reruns_only_the_stages_it_touches(run, tmp_path):
+    config, out, _ = run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    changed = dataclasses.replace(config, mv_epochs=2)
+    result = run_pipeline(changed, copy)
+    assert result.ran == ("train_mv", "reconstruct", "evaluate", "report")
+    # Outputs that validate are kept; an incomplete one is redone.
+    (copy / "report" / "results.md").unlink()
+    assert run_pipeline(changed, copy).ran == ("report",)
+
+
+def test_an_interrupted_stage_resumes_in_place(run, tmp_path):
+    config, out, _ = run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    stamp_path = copy / "stages" / "decoder.json"
+    stamp = json.loads(stamp_path.read_text())
+    stamp_path.write_text(json.dumps({**stamp, "status": "running"}))  # as if killed after the last checkpoint
+    decoder_id = stamp["summary"]["decoder_id"]
+    result = run_pipeline(config, copy)
+    assert result.ran == ("decoder",)  # resumed from its checkpoint: same decoder, nothing downstream changes
+    assert json.loads(stamp_path.read_text())["summary"]["decoder_id"] == decoder_id
+
+
+def test_until_stops_after_the_stage(run, tmp_path):
+    config, out, _ = run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    result = run_pipeline(dataclasses.replace(config, mesh_resolution=24), copy, until="reconstruct")
+    assert [s.name for s in result.stages] == list(STAGE_NAMES[: STAGE_NAMES.index("reconstruct") + 1])
+    assert result.ran == ("reconstruct",)
+    with pytest.raises(ValueError, match="unknown stage"):
+        run_pipeline(config, copy, until="nope")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_a_failed_stage_is_named(run, tmp_path):
+    config, out, _ = run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    (copy / "stages" / "decoder.json").unlink()  # the decoder must be trained again, on a missing GPU
+    with pytest.raises(PipelineError, match="stage 'decoder' failed: .*CUDA") as info:
+        run_pipeline(dataclasses.replace(config, device="cuda"), copy)
+    assert info.value.stage == "decoder"
+    assert json.loads((copy / "stages" / "decoder.json").read_text())["status"] == "running"
+
+
+def test_cli_reports_the_failed_stage(tmp_path):
+    r = CliRunner().invoke(app, ["run", "--preset", "ci", "--out", str(tmp_path / "run"), "--dataset", "no_such_dataset"])
+    assert r.exit_code == 1
+    assert "stage 'split' failed" in r.output and "no_such_dataset" in r.output
+    r = CliRunner().invoke(app, ["run", "--preset", "nope", "--out", str(tmp_path / "run")])
+    assert r.exit_code == 2 and "unknown pipeline preset" in r.output
+
+
+def test_presets():
+    assert set(PIPELINE_PRESETS) == {"ci", "cpu", "paper"}
+    for name, preset in PIPELINE_PRESETS.items():
+        assert preset.name == name
+        assert PipelineConfig.from_dict(preset.to_dict()) == preset
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            preset.mv_epochs = 1  # type: ignore[misc]
+    assert pipeline_preset("ci", mv_epochs=2).mv_epochs == 2
+    with pytest.raises(ValueError, match="ablations"):
+        pipeline_preset("ci", ablations=("full",))
+    with pytest.raises(ValueError, match="unknown pipeline config field"):
+        PipelineConfig.from_dict({"name": "x", "nope": 1})
