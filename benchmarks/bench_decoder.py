@@ -4,7 +4,7 @@ On one machine and one data set (``pcgen sdf`` of ``--shapes`` procedural vehicl
 own SDF samples), for each decoder size it
 
 1. measures training throughput at 1 and 2 torch threads: samples per second through forward,
-   backward and Adam, the best of a few timed epochs of the real trainer
+   backward and Adam, the median of a few timed epochs of the real trainer
    (``mvdeepsdf.train_decoder``), all sizes measured one after the other before any training;
 2. trains it with ``train_decoder`` for as many epochs as that throughput allows in ``--budget``
    seconds at ``--threads`` threads (every size gets the same compute time and its own
@@ -139,7 +139,7 @@ def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _throughput(sdf_dir: Path, run: Path, cfg, data, epochs: int, threads: int) -> float:
-    """Best samples/s over ``epochs`` epochs of the real trainer (first skipped) at ``threads`` threads."""
+    """Median samples/s over ``epochs`` epochs of the real trainer (first skipped) at ``threads`` threads."""
     rates: list[float] = []
     shutil.rmtree(run, ignore_errors=True)
     before = torch.get_num_threads()
@@ -149,7 +149,7 @@ def _throughput(sdf_dir: Path, run: Path, cfg, data, epochs: int, threads: int) 
     finally:
         torch.set_num_threads(before)
     shutil.rmtree(run, ignore_errors=True)
-    return max(rates[1:] or rates)
+    return float(np.median(rates[1:] or rates))
 
 
 def main() -> None:
@@ -163,7 +163,7 @@ def main() -> None:
     ap.add_argument("--sizes", default=",".join(SIZES), help=f"comma-separated, from {','.join(SIZES)}")
     ap.add_argument("--lr-decoder", type=float, default=None, help="for every size (default: its training preset's)")
     ap.add_argument("--lr-codes", type=float, default=None, help="for every size (default: its training preset's)")
-    ap.add_argument("--warmup-epochs", type=int, default=4, help="epochs timed for the throughput (first one skipped)")
+    ap.add_argument("--warmup-epochs", type=int, default=6, help="epochs timed for the throughput (first one skipped)")
     ap.add_argument("--grid", type=int, default=64)
     ap.add_argument("--chamfer-shapes", type=int, default=4)
     ap.add_argument("--chamfer-points", type=int, default=10_000)
@@ -203,7 +203,7 @@ def main() -> None:
     print("-" * len(header))
     names = args.sizes.split(",")
     # 1. throughput of every size first, close together in time (relative speeds are what the budget
-    # needs); the best of a few epochs of the real trainer, the least disturbed by other load.
+    # needs); the median of a few epochs of the real trainer (the first skipped).
     sps: dict[str, dict[int, float]] = {name: {} for name in names}
     for threads in (1, 2):
         for name in names:

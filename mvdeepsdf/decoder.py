@@ -68,9 +68,10 @@ class DecoderConfig:
 DECODER_PRESETS: dict[str, DecoderConfig] = {
     # The reference architecture (DeepSDF / MV-DeepSDF): 8 x 512, 256-d codes.
     "paper": DecoderConfig(latent_size=256, width=512, depth=8, skip_in=(4,), dropout=0.2),
-    # CPU preset: about 1/12 of the paper's FLOPs per sample; chosen by measuring accuracy
-    # against cost (see the README's stage-one numbers).
-    "cpu": DecoderConfig(latent_size=64, width=192, depth=6, skip_in=(3,), dropout=0.0),
+    # CPU preset: 6 x 128, about 1/22 of the paper's FLOPs per sample. Chosen with
+    # benchmarks/bench_decoder.py: for an equal training time on 2 CPU cores it fits 8 and 24
+    # procedural cars best of the sizes tried (README, "DeepSDF stage one: decoder training").
+    "cpu": DecoderConfig(latent_size=64, width=128, depth=6, skip_in=(3,), dropout=0.0),
     # Tiny, for tests.
     "tiny": DecoderConfig(latent_size=16, width=64, depth=4, skip_in=(2,), dropout=0.0),
 }

@@ -190,8 +190,8 @@ TRAIN_PRESETS: dict[str, TrainDecoderConfig] = {
     "paper": TrainDecoderConfig(decoder=DECODER_PRESETS["paper"], epochs=2000, samples_per_shape=16384, shapes_per_batch=64),
     # 2-core CPU (README stage-one numbers): the cpu decoder; 4x fewer samples per shape and small
     # batches (more steps for the same compute), and 4x / 5x the reference learning rates, which
-    # fit best in the few hundred epochs a CPU run affords.
-    "cpu": TrainDecoderConfig(decoder=DECODER_PRESETS["cpu"], epochs=500, samples_per_shape=4096, shapes_per_batch=4,
+    # fit best in the few hundred epochs a CPU run affords. 36 shapes: about 1 s per epoch.
+    "cpu": TrainDecoderConfig(decoder=DECODER_PRESETS["cpu"], epochs=1000, samples_per_shape=4096, shapes_per_batch=4,
                               lr_decoder=2e-3, lr_codes=5e-3),
     # Tests and smoke runs: overfits a few shapes in seconds (few steps, so larger learning rates).
     "tiny": TrainDecoderConfig(decoder=DECODER_PRESETS["tiny"], epochs=300, samples_per_shape=2048, shapes_per_batch=8,
