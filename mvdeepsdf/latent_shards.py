@@ -140,7 +140,10 @@ def read_latents(folder: str | Path) -> LatentTable:
         raise ManifestError(f"status is {manifest.status!r}, expected 'complete'", path=root / MANIFEST_NAME, field="status")
     tables = []
     for info in manifest.shards:
-        p = root / info.path
+        rel = Path(info.path)
+        if rel.is_absolute() or ".." in rel.parts:
+            raise ManifestError(f"shard path {info.path!r} leaves the folder", path=root / MANIFEST_NAME)
+        p = root / rel
         if not p.is_file() or os.path.getsize(p) != info.bytes:
             raise ManifestError(f"shard {info.path} is missing or has the wrong size", path=root / MANIFEST_NAME)
         try:

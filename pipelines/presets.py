@@ -109,7 +109,7 @@ PIPELINE_PRESETS: dict[str, PipelineConfig] = {
         mv_val_fraction=0.0, mesh_resolution=64, chamfer_points=10_000, threads=1,
     ),
     # About an hour on 2 CPU cores (estimated): 48 vehicles, the CPU decoder with its training preset's
-    # 500 epochs (about 2.3 s each on one core: 20 minutes), about 620 latents to fit (about 10 minutes).
+    # epochs (about 1 s each for 36 shapes at 6 x 128), about 620 latents to fit (20-40 minutes on a busy VM).
     "cpu": PipelineConfig(
         name="cpu", dataset="procedural_cpu", sdf_samples=100_000, decoder_preset="cpu",
         mv_epochs=40, mv_lr=3e-4, mv_feature_size=512, mv_first_width=128, mv_points=256, mesh_resolution=128,
