@@ -70,7 +70,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .manifest import MANIFEST_NAME, STATUS_COMPLETE, Manifest, ManifestError, _inside
-from .schemas import KIND_KEY, VERSION_KEY, ShardKind, shard_kind
+from .schemas import KIND_KEY, LATENT_KINDS, VERSION_KEY, ShardKind, latents_kind, shard_kind
 from .shards import ShardInfo, sha256_file
 
 __all__ = [
@@ -123,6 +123,8 @@ CHECKS: tuple[str, ...] = (
     "rows.sdf_bound",
     "rows.sign_method",
     "rows.inside_fraction",
+    "rows.latent_kind",
+    "rows.decoder_id",
 )
 """Every check name, in report order."""
 
@@ -136,6 +138,7 @@ MAX_ISSUES_PER_CHECK_AND_FILE = 20
 FINITE_COLUMNS = ("points", "sensor_origin", "azimuth_deg", "range", "height", "return_range")
 LIST_COLUMNS = ("points", "ring", "column", "return_range", "incidence_deg", "intensity")
 SDF_KIND = "sdf"
+LATENTS_KIND = "latents"
 """Manifest kind of SDF sample sets (rows checked by :func:`_check_sdf_rows`)."""
 BOUND_TOLERANCE = 1e-6
 """Slack on the ``xyz`` and ``sdf`` bounds of SDF samples (canonical units)."""
@@ -813,8 +816,54 @@ def _check_totals(manifest: Manifest, stats: dict[str, int], c: _Collector) -> N
             c.warning("manifest.totals", MANIFEST_NAME, f"totals.{key} is {manifest.totals[key]}, the data has {got}")
 
 
+def _latents_kind_of(root: Path, manifest: Manifest) -> ShardKind:
+    """The latents kind of a folder: its latent size from the manifest totals or the first shard."""
+    dim = manifest.totals.get("latent_size") if isinstance(manifest.totals, dict) else None
+    if dim is None and manifest.shards:
+        path = _inside(root, manifest.shards[0].path)
+        if path is not None and path.is_file():
+            field_type = pq.read_schema(path).field("latent").type
+            dim = getattr(field_type, "list_size", None)
+    if not isinstance(dim, int) or dim < 1:
+        raise ValueError("latents manifest gives no latent size (totals.latent_size) and no readable shard")
+    return latents_kind(dim)
+
+
+def _check_latent_rows(
+    pf: pq.ParquetFile, info: ShardInfo, good: set[str], seen: set[tuple[str, int]], decoder_ids: set[str],
+    stats: dict[str, int], c: _Collector,
+) -> None:
+    """Latent rows: finite codes, known kinds, no duplicate (instance_id, sweep_index)."""
+    rel = info.path
+    needed = {"instance_id", "sweep_index", "kind", "latent", "decoder_id"}
+    if not needed <= good:
+        return
+    table = pf.read(columns=sorted(needed))
+    stats["rows"] += table.num_rows
+    ids = table.column("instance_id").to_pylist()
+    _check_keys(_one_array(table.column("instance_id")), info, c)
+    sweeps = [-1 if v is None else int(v) for v in table.column("sweep_index").to_pylist()]
+    c.ran("rows.duplicate")
+    for iid, si in zip(ids, sweeps):
+        if (iid, si) in seen:
+            c.error("rows.duplicate", rel, f"instance {iid!r} sweep {None if si < 0 else si}: latent listed twice")
+        seen.add((iid, si))
+    c.ran("rows.latent_kind")
+    for iid, k in zip(ids, table.column("kind").to_pylist()):
+        if k not in LATENT_KINDS:
+            c.error("rows.latent_kind", rel, f"instance {iid!r}: kind {k!r} is not one of {LATENT_KINDS}")
+    c.ran("rows.finite")
+    col = _one_array(table.column("latent"))
+    dim = col.type.list_size
+    values = np.asarray(pc.list_flatten(col).to_numpy(zero_copy_only=False), dtype=np.float64).reshape(-1, dim)
+    bad = ~np.isfinite(values).all(axis=1)
+    for r in np.flatnonzero(bad):
+        c.error("rows.finite", rel, f"instance {ids[r]!r} sweep {None if sweeps[r] < 0 else sweeps[r]}: latent has non-finite values")
+    decoder_ids.update(table.column("decoder_id").to_pylist())
+
+
 def validate_dataset(out_dir: str | os.PathLike[str]) -> ValidationReport:
-    """Validate a dataset directory (manifest + sweep or SDF shards); never raises on bad data.
+    """Validate a dataset directory (manifest + sweep, SDF or latents shards); never raises on bad data.
 
     Args:
         out_dir: Directory holding ``manifest.json`` and the Parquet shards it lists.
@@ -853,9 +902,10 @@ def validate_dataset(out_dir: str | os.PathLike[str]) -> ValidationReport:
         c.error("manifest.status", MANIFEST_NAME, f"status is {manifest.status!r}: interrupted run; re-run the command to resume")
     c.ran("manifest.kind")
     kind: ShardKind | None
+    is_latents = manifest.kind == LATENTS_KIND
     try:
-        kind = shard_kind(manifest.kind)
-    except KeyError as exc:
+        kind = _latents_kind_of(root, manifest) if is_latents else shard_kind(manifest.kind)
+    except (KeyError, ValueError) as exc:
         kind = None
         c.error("manifest.kind", MANIFEST_NAME, str(exc.args[0]))
     if kind is not None:
@@ -876,6 +926,8 @@ def validate_dataset(out_dir: str | os.PathLike[str]) -> ValidationReport:
     failed = {f["instance_id"] for f in manifest.failures}
 
     acc: dict[str, _InstanceAcc] = {}
+    seen_latent_keys: set[tuple[str, int]] = set()
+    decoder_ids: set[str] = set()
     unchecked: set[str] = set()
     all_read = True  # every listed shard's rows were read (totals are only compared then)
     listed: set[Path] = set()
@@ -921,7 +973,9 @@ def validate_dataset(out_dir: str | os.PathLike[str]) -> ValidationReport:
                 continue
             _check_metadata(pf, manifest, kind, info, c)
             good = _check_schema(pf.schema_arrow, kind, rel, c)
-            if is_sdf:
+            if is_latents:
+                _check_latent_rows(pf, info, good, seen_latent_keys, decoder_ids, stats, c)
+            elif is_sdf:
                 if not _check_sdf_rows(pf, info, good, manifest, sources, acc, stats, c):
                     unchecked.update(info.keys)
             else:
@@ -942,8 +996,12 @@ def validate_dataset(out_dir: str | os.PathLike[str]) -> ValidationReport:
     for p in sorted(root.glob(".*.tmp")):
         c.warning("shard.unlisted", p.name, "leftover temporary file from an interrupted write")
 
-    stats["instances"] = len(acc)
-    if kind is not None:
+    stats["instances"] = len(acc) if not is_latents else len({k for k, _ in seen_latent_keys})
+    if is_latents:
+        c.ran("rows.decoder_id")
+        if len(decoder_ids) > 1:
+            c.warning("rows.decoder_id", None, f"latents of {len(decoder_ids)} different decoders: {sorted(decoder_ids)[:3]}")
+    elif kind is not None:
         (_finish_sdf_instances if is_sdf else _finish_instances)(manifest, sources, failed, acc, unchecked, c)
         if manifest.status == STATUS_COMPLETE and not unchecked and all_read:
             _check_totals(manifest, stats, c)

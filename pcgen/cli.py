@@ -191,10 +191,10 @@ def sdf(
 
 @app.command()
 def validate(
-    out: Annotated[Path, typer.Argument(help="A folder written by pcgen render or pcgen sdf.")],
+    out: Annotated[Path, typer.Argument(help="A folder written by pcgen render, pcgen sdf, train-decoder (RUN/latents) or fit-latents.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
 ) -> None:
-    """Validate a sweep or SDF data set: schema, checksums, counts, keys, values, bounds, poses."""
+    """Validate a sweep, SDF or latents data set: schema, checksums, counts, keys, values, bounds, poses."""
     from data_manifests import validate_dataset
 
     report = validate_dataset(out)
