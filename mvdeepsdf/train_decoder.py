@@ -38,13 +38,11 @@ the same device and thread count).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import io
 import json
 import logging
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -55,11 +53,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from data_manifests.atomic import atomic_write_bytes
 from mvdeepsdf import __version__
 from mvdeepsdf.decoder import DECODER_PRESETS, DecoderConfig, DeepSDFDecoder, decoder_preset
 from mvdeepsdf.latent_shards import write_latents
 from mvdeepsdf.runs import DECODER_FILE, RunError, resolve_device, save_decoder
 from mvdeepsdf.sdf_data import SdfSamples, load_sdf_samples, shape_batches
+from mvdeepsdf.tracking import MetricsLog
 
 __all__ = [
     "TrainDecoderConfig",
@@ -278,24 +278,7 @@ def _epoch_rng(seed: int, epoch: int) -> np.random.Generator:
 
 
 def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    try:  # make the rename durable
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:  # pragma: no cover - platforms without directory fsync
-        pass
+    atomic_write_bytes(path, data)
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
@@ -426,49 +409,6 @@ def _check_resumable(run: Path, payload: dict[str, Any], cfg: TrainDecoderConfig
 
 
 # -- metrics --------------------------------------------------------------------------------------
-class _Metrics:
-    """metrics.csv (truncated to the resumed epoch) and an optional TensorBoard writer."""
-
-    def __init__(self, run: Path, start_epoch: int, tensorboard: bool) -> None:
-        self.path = run / METRICS_FILE
-        rows: list[dict[str, str]] = []
-        if start_epoch > 0 and self.path.is_file():
-            with open(self.path, newline="") as f:
-                for row in csv.DictReader(f):
-                    try:
-                        if int(row["epoch"]) <= start_epoch:
-                            rows.append(row)
-                    except (KeyError, TypeError, ValueError):
-                        continue  # a line cut short by an interruption
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=_METRIC_FIELDS, lineterminator="\n")
-        w.writeheader()
-        w.writerows({k: r.get(k, "") for k in _METRIC_FIELDS} for r in rows)
-        _atomic_bytes(self.path, buf.getvalue().encode())
-        self.file = open(self.path, "a", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=_METRIC_FIELDS, lineterminator="\n")
-        self.tb = None
-        if tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError:
-                log.warning("tensorboard is not installed: metrics go to %s only (pip install tensorboard)", self.path)
-            else:
-                self.tb = SummaryWriter(log_dir=str(run / TENSORBOARD_DIR), purge_step=start_epoch + 1 if start_epoch else None)
-
-    def log(self, stats: EpochStats) -> None:
-        self.writer.writerow(stats.row())
-        self.file.flush()
-        if self.tb is not None:
-            for k in ("loss", "code_reg", "total", "lr_decoder", "lr_codes", "code_norm", "samples_per_s"):
-                self.tb.add_scalar(f"train/{k}", getattr(stats, k), stats.epoch)
-
-    def close(self) -> None:
-        self.file.close()
-        if self.tb is not None:
-            self.tb.close()
-
-
 # -- the entry point ------------------------------------------------------------------------------
 def train_decoder(
     sdf_dir: str | Path,
@@ -533,7 +473,8 @@ def train_decoder(
         data.num_shapes, cfg.epochs, cfg.samples_per_shape, device,
     )
 
-    metrics = _Metrics(run, start_epoch, cfg.tensorboard)
+    metrics = MetricsLog(run, _METRIC_FIELDS, start_epoch=start_epoch, tensorboard=cfg.tensorboard,
+                         file_name=METRICS_FILE, tb_dir=TENSORBOARD_DIR)
     try:
         for epoch in range(start_epoch, cfg.epochs):
             t0 = time.perf_counter()
@@ -548,7 +489,7 @@ def train_decoder(
                 code_norm=float(codes.weight.detach().norm(dim=1).mean()), seconds=dt,
                 samples_per_s=data.num_shapes * cfg.samples_per_shape / dt,
             )
-            metrics.log(stats)
+            metrics.log(stats.row())
             if on_epoch is not None:
                 on_epoch(stats)
             done = epoch + 1
