@@ -30,7 +30,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from .atomic import fsync_dir
+from .atomic import atomic_write_bytes
 from .schemas import ShardKind
 
 __all__ = [
@@ -371,18 +371,7 @@ class ShardWriter:
         )
         data = sink.getvalue().to_pybytes()
         name = shard_name(self.prefix, self.next_index)
-        final = self.out_dir / name
-        tmp = self.out_dir / f".{name}.{os.getpid()}.tmp"
-        try:
-            with open(tmp, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, final)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        fsync_dir(self.out_dir)
+        atomic_write_bytes(self.out_dir / name, data)
 
         keys = [str(k) for k in pc.unique(table.column("instance_id")).to_pylist()] if (
             "instance_id" in table.column_names

@@ -34,6 +34,33 @@ def _axes(forward: Optional[str], up: Optional[str]):
         _fail(str(exc))
 
 
+def _dataset_splits(dataset: Optional[str], items) -> Optional[dict[str, str]]:
+    """Split of every item from a dataset definition (None without ``--dataset``)."""
+    if dataset is None:
+        return None
+    from data_manifests import assign_split, load_dataset_definition
+
+    try:
+        definition = load_dataset_definition(dataset)
+    except (ValueError, FileNotFoundError, KeyError) as exc:
+        _fail(str(exc))
+    return {it.instance_id: assign_split(it.instance_id, definition) for it in items}
+
+
+def _run_with_progress(label: str, total: int, run):
+    """Run a per-instance job ``run(on_progress)`` under a progress bar; a JobError exits with its message."""
+    from pcgen.job import JobError
+
+    columns = [TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[iid]}"), TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, console=console, transient=False) as progress:
+        task = progress.add_task(label, total=total, iid="")
+        try:
+            return run(lambda done, _total, iid: progress.update(task, completed=done, iid=iid))
+        except JobError as exc:
+            progress.stop()
+            _fail(str(exc))
+
+
 MeshesOpt = Annotated[str, typer.Option("--meshes", help="ShapeNet root/synset folder, mesh folder, mesh file, or procedural:N[:SEED].")]
 ForwardOpt = Annotated[Optional[str], typer.Option(help="Source axis pointing to the vehicle front (+x -x +y -y +z -z); ShapeNet: -z.")]
 UpOpt = Annotated[Optional[str], typer.Option(help="Source axis pointing up; ShapeNet: +y.")]
@@ -65,7 +92,7 @@ def render(
 ) -> None:
     """Render LiDAR sweeps of vehicles into Parquet shards (resumes an interrupted run)."""
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from pcgen.job import JobError, render_dataset
+    from pcgen.job import render_dataset
     from pcgen.lidar import SensorConfigError, resolve_lidar
     from pcgen.meshes.sources import MeshError, resolve_meshes
     from pcgen.poses import PoseConfig
@@ -79,29 +106,14 @@ def render(
         _fail(str(exc))
     if backend not in ("open3d", "embreex"):
         _fail(f"--backend {backend!r}: choose open3d or embreex")
-    splits = None
-    if dataset is not None:
-        from data_manifests import assign_split, load_dataset_definition
-
-        try:
-            definition = load_dataset_definition(dataset)
-        except (ValueError, FileNotFoundError, KeyError) as exc:
-            _fail(str(exc))
-        splits = {it.instance_id: assign_split(it.instance_id, definition) for it in items}
+    splits = _dataset_splits(dataset, items)
     config = RenderConfig(lidar=sensor, poses=poses, seed=seed, noise=not no_noise, backend=backend, cull=not no_cull)
-    columns = [TextColumn("[bold]render"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[iid]}"), TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, console=console, transient=False) as progress:
-        task = progress.add_task("render", total=len(items), iid="")
-
-        def on_progress(done: int, total: int, iid: str) -> None:
-            progress.update(task, completed=done, iid=iid)
-
-        try:
-            summary = render_dataset(
-                items, config, out, workers=workers, splits=splits, max_rows=max_rows, overwrite=overwrite, on_progress=on_progress
-            )
-        except JobError as exc:
-            _fail(str(exc))
+    summary = _run_with_progress(
+        "render", len(items),
+        lambda on_progress: render_dataset(
+            items, config, out, workers=workers, splits=splits, max_rows=max_rows, overwrite=overwrite, on_progress=on_progress
+        ),
+    )
     if summary.already_complete:
         console.print(f"{out}: already complete (same config); nothing to do")
     table = Table(title=f"pcgen render -> {out}", show_header=False)
@@ -139,7 +151,6 @@ def sdf(
 ) -> None:
     """Write DeepSDF training samples (points and signed distances) of normalised meshes (resumes)."""
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from pcgen.job import JobError
     from pcgen.meshes.sources import MeshError, resolve_meshes
     from pcgen.sdf import SamplingConfig, SdfConfig, sdf_dataset
 
@@ -148,28 +159,13 @@ def sdf(
         items = resolve_meshes(meshes, _axes(forward, up), real_length)
     except (MeshError, ValueError) as exc:
         _fail(str(exc))
-    splits = None
-    if dataset is not None:
-        from data_manifests import assign_split, load_dataset_definition
-
-        try:
-            definition = load_dataset_definition(dataset)
-        except (ValueError, FileNotFoundError, KeyError) as exc:
-            _fail(str(exc))
-        splits = {it.instance_id: assign_split(it.instance_id, definition) for it in items}
-    columns = [TextColumn("[bold]sdf"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[iid]}"), TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, console=console, transient=False) as progress:
-        task = progress.add_task("sdf", total=len(items), iid="")
-
-        def on_progress(done: int, total: int, iid: str) -> None:
-            progress.update(task, completed=done, iid=iid)
-
-        try:
-            summary = sdf_dataset(
-                items, config, out, workers=workers, splits=splits, max_rows=max_rows, overwrite=overwrite, on_progress=on_progress
-            )
-        except JobError as exc:
-            _fail(str(exc))
+    splits = _dataset_splits(dataset, items)
+    summary = _run_with_progress(
+        "sdf", len(items),
+        lambda on_progress: sdf_dataset(
+            items, config, out, workers=workers, splits=splits, max_rows=max_rows, overwrite=overwrite, on_progress=on_progress
+        ),
+    )
     if summary.already_complete:
         console.print(f"{out}: already complete (same config); nothing to do")
     table = Table(title=f"pcgen sdf -> {out}", show_header=False)
