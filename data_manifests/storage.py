@@ -51,6 +51,8 @@ __all__ = [
     "read_table",
     "read_schema",
     "parquet_file",
+    "read_bytes",
+    "write_bytes_atomic",
     "s3_filesystem",
 ]
 
@@ -153,6 +155,14 @@ class Storage(ABC):
         """Sorted names of the files directly in the folder that match the ``fnmatch`` ``pattern``."""
 
     @abstractmethod
+    def list_tree(self, folder: str = "") -> list[str]:
+        """Sorted relative POSIX names (from this folder) of every file under ``folder``, at any depth."""
+
+    @abstractmethod
+    def is_dir(self, name: str) -> bool:
+        """Whether ``name`` is a sub-folder (an S3 prefix: whether any object lies under it)."""
+
+    @abstractmethod
     def remove(self, name: str) -> None:
         """Delete a member (no error when it is missing)."""
 
@@ -162,6 +172,10 @@ class Storage(ABC):
 
     def sync(self) -> None:
         """Make earlier renames and deletions durable (local: fsync of the folder; S3: nothing)."""
+
+    def child(self, name: str) -> "Storage":
+        """The storage of the sub-folder ``name`` (need not exist yet)."""
+        return open_storage(self.member(name))
 
     def read_text(self, name: str) -> str:
         """A member decoded as UTF-8."""
@@ -226,12 +240,23 @@ class LocalStorage(Storage):
         return open(self.root / name, "rb")
 
     def write_atomic(self, name: str, data: bytes) -> None:
-        atomic_write_bytes(self.root / name, data)
+        path = self.root / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, data)
 
     def list(self, pattern: str = "*") -> list[str]:
         if not self.root.is_dir():
             return []
         return sorted(p.name for p in self.root.glob(pattern) if p.is_file())
+
+    def list_tree(self, folder: str = "") -> list[str]:
+        base = self.root / folder if folder else self.root
+        if not base.is_dir():
+            return []
+        return sorted(p.relative_to(self.root).as_posix() for p in base.rglob("*") if p.is_file())
+
+    def is_dir(self, name: str) -> bool:
+        return (self.root / name).is_dir()
 
     def remove(self, name: str) -> None:
         (self.root / name).unlink(missing_ok=True)
@@ -345,6 +370,22 @@ class ObjectStorage(Storage):
         names = (i.base_name for i in infos if i.type == FileType.File)
         return sorted(n for n in names if fnmatch.fnmatchcase(n, pattern))
 
+    def list_tree(self, folder: str = "") -> list[str]:
+        from pyarrow.fs import FileSelector, FileType
+
+        base = self._path(folder) if folder else self._base
+        try:
+            infos = self.fs.get_file_info(FileSelector(base, recursive=True, allow_not_found=True))
+        except (pa.ArrowException, OSError) as exc:
+            raise StorageError(f"s3://{base}: cannot list: {exc}") from exc
+        start = len(self._base) + 1
+        return sorted(i.path[start:] for i in infos if i.type == FileType.File)
+
+    def is_dir(self, name: str) -> bool:
+        from pyarrow.fs import FileType
+
+        return self._info(self._path(name)).type == FileType.Directory
+
     def remove(self, name: str) -> None:
         path = self._path(name)
         if self.is_file(name):
@@ -403,6 +444,20 @@ def read_schema(location: Location) -> pa.Schema:
     store, name = split_member(location)
     with store.open_input(name) as f:
         return pq.read_schema(f)
+
+
+def read_bytes(location: Location) -> bytes:
+    """The bytes of one file (local path or URL); ``FileNotFoundError`` when it is missing."""
+    if not is_url(location):
+        return Path(location).read_bytes()
+    store, name = split_member(location)
+    return store.read_bytes(name)
+
+
+def write_bytes_atomic(location: Location, data: bytes) -> None:
+    """Write one file (local path or URL) atomically; a local parent folder is created."""
+    store, name = split_member(location)
+    store.write_atomic(name, data)
 
 
 def parquet_file(location: Location) -> pq.ParquetFile:

@@ -178,8 +178,8 @@ def fit_latents_cmd(
 
 @app.command("train-decoder")
 def train_decoder_cmd(
-    sdf: Annotated[str, typer.Option(help="SDF data set folder (manifest.json of kind sdf + shards, from `pcgen sdf`).")],
-    out: Annotated[str, typer.Option(help="Run folder: config.json, checkpoint.pt, metrics.csv, decoder.pt, latents/.")],
+    sdf: Annotated[str, typer.Option(help="SDF data set folder or s3:// prefix (manifest.json of kind sdf + shards, from `pcgen sdf`).")],
+    out: Annotated[str, typer.Option(help="Run folder or s3:// prefix: config.json, checkpoint.pt, metrics.csv, decoder.pt, latents/.")],
     preset: Annotated[str | None, typer.Option(help="Training preset: paper, cpu or tiny (default cpu; with --resume: the run's config).")] = None,
     epochs: Annotated[int | None, typer.Option(help="Epochs (passes over all shapes).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/checkpoint.pt (same result as an uninterrupted run).")] = False,
@@ -196,10 +196,11 @@ def train_decoder_cmd(
     import dataclasses
     import json
     import logging
-    from pathlib import Path
 
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from data_manifests.storage import StorageError, join, open_storage
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from mvdeepsdf import distributed
@@ -212,12 +213,12 @@ def train_decoder_cmd(
         import torch
 
         torch.set_num_threads(max(1, threads))
-    stored = Path(out) / CONFIG_FILE
     try:
         if preset is not None and preset not in TRAIN_PRESETS:
             raise ValueError(f"--preset {preset!r}: choose one of {', '.join(TRAIN_PRESETS)}")
-        if resume and preset is None and stored.is_file():
-            base = TrainDecoderConfig.from_dict(json.loads(stored.read_text()))
+        run = open_storage(out)
+        if resume and preset is None and run.is_file(CONFIG_FILE):
+            base = TrainDecoderConfig.from_dict(json.loads(run.read_text(CONFIG_FILE)))
         else:
             base = TRAIN_PRESETS[preset or "cpu"]
         overrides = {
@@ -225,7 +226,7 @@ def train_decoder_cmd(
             "checkpoint_every": checkpoint_every, "seed": seed, "splits": tuple(split) if split else None,
         }
         config = dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
-    except (ValueError, TypeError, json.JSONDecodeError) as exc:
+    except (ValueError, TypeError, json.JSONDecodeError, StorageError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
     columns = [TextColumn("[bold]train-decoder"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"),
@@ -238,7 +239,7 @@ def train_decoder_cmd(
 
         try:
             result = train_decoder(sdf, out, config, resume=resume, on_epoch=on_epoch)
-        except (SdfDataError, RunError, ValueError, FloatingPointError) as exc:
+        except (SdfDataError, RunError, ValueError, FloatingPointError, StorageError) as exc:
             progress.stop()
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)
@@ -247,16 +248,16 @@ def train_decoder_cmd(
     if distributed.is_main():
         console.print(
             f"decoder {result.decoder_id}: {result.epochs} epochs on {len(result.instance_ids)} shapes, final loss "
-            f"{result.final_loss:.5f}, {result.seconds:.1f} s -> {Path(out) / 'decoder.pt'}, latents in {result.latents_dir}"
+            f"{result.final_loss:.5f}, {result.seconds:.1f} s -> {join(out, 'decoder.pt')}, latents in {result.latents_dir}"
         )
 
 
 @app.command("train")
 def train_cmd(
-    shards: Annotated[str, typer.Option("--shards", help="Sweep folder (from `pcgen render`).")],
-    latents: Annotated[str, typer.Option("--latents", help="Per-sweep latents folder (from `mvdeepsdf fit-latents`).")],
-    decoder: Annotated[str, typer.Option("--decoder", help="Decoder run folder; its latents/ are the targets.")],
-    out: Annotated[str, typer.Option("--out", help="Run folder: config.json, checkpoint.pt, metrics.csv, model.pt.")],
+    shards: Annotated[str, typer.Option("--shards", help="Sweep folder or s3:// prefix (from `pcgen render`).")],
+    latents: Annotated[str, typer.Option("--latents", help="Per-sweep latents folder or s3:// prefix (from `mvdeepsdf fit-latents`).")],
+    decoder: Annotated[str, typer.Option("--decoder", help="Decoder run folder or s3:// prefix; its latents/ are the targets.")],
+    out: Annotated[str, typer.Option("--out", help="Run folder or s3:// prefix: config.json, checkpoint.pt, metrics.csv, model.pt.")],
     epochs: Annotated[int, typer.Option(help="Epochs (the paper: 20).")] = 20,
     lr: Annotated[float, typer.Option(help="Adam learning rate (the paper: 1e-5).")] = 1e-5,
     batch_vehicles: Annotated[int, typer.Option(help="Vehicles per step (the paper: 1).")] = 1,
@@ -271,11 +272,10 @@ def train_cmd(
     seed: Annotated[int, typer.Option(help="Seed of the initialisation and the data order.")] = 0,
 ) -> None:
     """Train the MV-DeepSDF set network on sweeps + per-sweep latents -> ground-truth latents (stage two; under torchrun: data-parallel)."""
-    from pathlib import Path
-
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from data_manifests.storage import StorageError, join
     from mvdeepsdf import distributed
     from mvdeepsdf.latent_shards import read_latents
     from mvdeepsdf.mvnet import MVNetConfig
@@ -284,7 +284,7 @@ def train_cmd(
     from mvdeepsdf.train_mv import TrainMVConfig, train_mv
 
     console = Console(stderr=True)
-    targets = Path(decoder) / "latents"
+    targets = join(decoder, "latents")
     try:
         dim = read_latents(latents).latents.shape[1]
         config = TrainMVConfig(
@@ -303,7 +303,7 @@ def train_cmd(
 
         try:
             history = train_mv(shards, latents, targets, out, config, device=device, resume=resume, on_epoch=on_epoch)
-        except (RunError, SweepDataError, ValueError) as exc:
+        except (RunError, SweepDataError, ValueError, StorageError) as exc:
             progress.stop()
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)
@@ -311,7 +311,7 @@ def train_cmd(
             distributed.cleanup()
     last = history[-1] if history else None
     if last is not None and distributed.is_main():
-        console.print(f"MV-DeepSDF ({variant}): {last.epoch} epochs, train MSE {last.train_loss:.4g}, val MSE {last.val_loss:.4g} -> {Path(out) / 'model.pt'}")
+        console.print(f"MV-DeepSDF ({variant}): {last.epoch} epochs, train MSE {last.train_loss:.4g}, val MSE {last.val_loss:.4g} -> {join(out, 'model.pt')}")
 
 
 @app.command("reconstruct")

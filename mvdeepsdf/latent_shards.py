@@ -11,10 +11,9 @@ manifest is written last, so a folder with a complete manifest always has all it
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
@@ -23,6 +22,7 @@ import pyarrow as pa
 from data_manifests.manifest import MANIFEST_NAME, STATUS_COMPLETE, Manifest, ManifestError
 from data_manifests.schemas import LATENT_KINDS, latents_kind
 from data_manifests.shards import ShardWriter
+from data_manifests.storage import Location, open_storage
 
 __all__ = ["LatentTable", "write_latents", "read_latents"]
 
@@ -50,7 +50,7 @@ class LatentTable:
 
 
 def write_latents(
-    out_dir: str | Path,
+    out_dir: Location,
     instance_ids: Sequence[str],
     latents: np.ndarray,
     *,
@@ -63,7 +63,7 @@ def write_latents(
     config: dict[str, Any] | None = None,
     sources: list[dict[str, Any]] | None = None,
     created_by: str = "mvdeepsdf",
-) -> Path:
+) -> Path | str:
     """Write ``latents`` as one latents shard and a complete manifest into ``out_dir``.
 
     Old ``latents-*.parquet`` files and the manifest in ``out_dir`` are removed first (the manifest
@@ -83,7 +83,7 @@ def write_latents(
         sources: manifest ``sources`` entries (each with ``instance_id`` and ``source``).
 
     Returns:
-        The manifest path.
+        The manifest's location (a Path, or its ``s3://`` URL when ``out_dir`` is one).
     """
     latents = np.asarray(latents, dtype=np.float32)
     n = len(instance_ids)
@@ -95,11 +95,11 @@ def write_latents(
         bad = int(np.argmax(~np.isfinite(latents).all(axis=1)))
         raise ValueError(f"latent of {instance_ids[bad]!r} (row {bad}) is not finite")
     shard_kind = latents_kind(latents.shape[1])
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / MANIFEST_NAME).unlink(missing_ok=True)
-    for old in out.glob(f"{_PREFIX}-*.parquet"):
-        old.unlink()
+    out = open_storage(out_dir)
+    out.make()
+    out.remove(MANIFEST_NAME)
+    for old in out.list(f"{_PREFIX}-*.parquet"):
+        out.remove(old)
 
     if isinstance(iterations, int) or iterations is None:
         iterations = [iterations] * n
@@ -118,43 +118,41 @@ def write_latents(
         w.write(table)
     manifest.status = STATUS_COMPLETE
     manifest.totals = {"latents": n, "latent_size": int(latents.shape[1])}
-    path = manifest.write(out)
+    path = manifest.write(out.location)
     log.info("wrote %d %s latents (D = %d) to %s", n, kind, latents.shape[1], out)
     return path
 
 
-def read_latents(folder: str | Path) -> LatentTable:
+def read_latents(folder: Location) -> LatentTable:
     """Read every shard of a latents folder, checking its manifest, file sizes and schema.
 
     Raises:
         ManifestError: the manifest is missing, invalid, of another kind or not complete, or a
             shard is missing or does not have the declared schema.
     """
-    import pyarrow.parquet as pq
-
-    root = Path(folder)
-    manifest = Manifest.load(root)
+    root = open_storage(folder)
+    where = root.member(MANIFEST_NAME)
+    manifest = Manifest.load(root.location)
     if manifest.kind != _PREFIX:
-        raise ManifestError(f"kind is {manifest.kind!r}, expected 'latents'", path=root / MANIFEST_NAME, field="kind")
+        raise ManifestError(f"kind is {manifest.kind!r}, expected 'latents'", path=where, field="kind")
     if not manifest.is_complete:
-        raise ManifestError(f"status is {manifest.status!r}, expected 'complete'", path=root / MANIFEST_NAME, field="status")
+        raise ManifestError(f"status is {manifest.status!r}, expected 'complete'", path=where, field="status")
     tables = []
     for info in manifest.shards:
-        rel = Path(info.path)
+        rel = PurePosixPath(info.path)
         if rel.is_absolute() or ".." in rel.parts:
-            raise ManifestError(f"shard path {info.path!r} leaves the folder", path=root / MANIFEST_NAME)
-        p = root / rel
-        if not p.is_file() or os.path.getsize(p) != info.bytes:
-            raise ManifestError(f"shard {info.path} is missing or has the wrong size", path=root / MANIFEST_NAME)
+            raise ManifestError(f"shard path {info.path!r} leaves the folder", path=where)
+        if not root.is_file(info.path) or root.size(info.path) != info.bytes:
+            raise ManifestError(f"shard {info.path} is missing or has the wrong size", path=where)
         try:
-            t = pq.read_table(p)
+            t = root.read_table(info.path)
         except (OSError, pa.ArrowException) as exc:
-            raise ManifestError(f"shard {info.path} is not readable Parquet: {exc}", path=root / MANIFEST_NAME) from None
+            raise ManifestError(f"shard {info.path} is not readable Parquet: {exc}", path=where) from None
         if "latent" not in t.schema.names or not pa.types.is_fixed_size_list(t.schema.field("latent").type):
-            raise ManifestError(f"shard {info.path} has no fixed-size 'latent' column", path=root / MANIFEST_NAME)
+            raise ManifestError(f"shard {info.path} has no fixed-size 'latent' column", path=where)
         dim = t.schema.field("latent").type.list_size
         if not t.schema.equals(latents_kind(dim).schema):
-            raise ManifestError(f"shard {info.path} does not have the latents schema: {t.schema}", path=root / MANIFEST_NAME)
+            raise ManifestError(f"shard {info.path} does not have the latents schema: {t.schema}", path=where)
         tables.append(t)
     t = pa.concat_tables(tables)
     dim = t.schema.field("latent").type.list_size

@@ -1,5 +1,8 @@
 """Run folders: where a trained decoder (and later MV-DeepSDF models) live on disk.
 
+A run folder is a local folder or an ``s3://`` prefix (:mod:`data_manifests.storage`); every file
+in it is written in one atomic step (local: temporary file and rename; S3: one complete upload).
+
 A decoder run folder holds ``decoder.pt``: ``{"config": DecoderConfig.to_dict(), "state_dict": ...,
 "decoder_id": str, "epoch": int, "extra": dict}``, written atomically. ``decoder_id`` names the
 trained weights (architecture hash + a hash of the weights) and is stored with every latent fitted
@@ -10,15 +13,17 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
-from pathlib import Path
 from typing import Any
 
 import torch
 
+from data_manifests.storage import Location, Storage, StorageError, open_storage
 from mvdeepsdf.decoder import DecoderConfig, DeepSDFDecoder
 
-__all__ = ["DECODER_FILE", "RunError", "save_decoder", "load_decoder", "weights_id", "resolve_device"]
+__all__ = [
+    "DECODER_FILE", "RunError", "save_decoder", "load_decoder", "weights_id", "resolve_device",
+    "save_torch", "load_torch",
+]
 
 DECODER_FILE = "decoder.pt"
 
@@ -45,10 +50,37 @@ def weights_id(decoder: DeepSDFDecoder) -> str:
     return f"{decoder.config.config_hash()}-{h.hexdigest()[:12]}"
 
 
-def save_decoder(run_dir: str | Path, decoder: DeepSDFDecoder, epoch: int, extra: dict[str, Any] | None = None) -> str:
+def save_torch(run: Location | Storage, name: str, payload: Any) -> None:
+    """``torch.save`` of ``payload`` into the member ``name`` of a run folder, atomically."""
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    store = open_storage(run)
+    store.make()
+    store.write_atomic(name, buf.getvalue())
+
+
+def load_torch(run: Location | Storage, name: str, what: str) -> Any:
+    """The payload of the member ``name`` of a run folder (tensors on the CPU, weights only).
+
+    Raises:
+        FileNotFoundError: the member is missing.
+        RunError: it is unreadable or not a torch file; ``what`` names what it should be.
+    """
+    store = open_storage(run)
+    try:
+        data = store.read_bytes(name)
+    except FileNotFoundError:
+        raise
+    except (OSError, StorageError) as exc:
+        raise RunError(f"{store.member(name)}: cannot read the {what}: {exc}") from exc
+    try:
+        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, ValueError, OSError) as exc:
+        raise RunError(f"{store.member(name)}: not a valid {what}: {exc}") from exc
+
+
+def save_decoder(run_dir: Location | Storage, decoder: DeepSDFDecoder, epoch: int, extra: dict[str, Any] | None = None) -> str:
     """Write ``run_dir/decoder.pt`` atomically; returns the decoder id."""
-    run = Path(run_dir)
-    run.mkdir(parents=True, exist_ok=True)
     decoder_id = weights_id(decoder)
     payload = {
         "config": decoder.config.to_dict(),
@@ -57,28 +89,22 @@ def save_decoder(run_dir: str | Path, decoder: DeepSDFDecoder, epoch: int, extra
         "epoch": int(epoch),
         "extra": extra or {},
     }
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    tmp = run / f".{DECODER_FILE}.tmp"
-    with open(tmp, "wb") as f:
-        f.write(buf.getvalue())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, run / DECODER_FILE)
+    save_torch(run_dir, DECODER_FILE, payload)
     return decoder_id
 
 
-def load_decoder(run_dir: str | Path, device: str | torch.device = "cpu") -> tuple[DeepSDFDecoder, str]:
+def load_decoder(run_dir: Location | Storage, device: str | torch.device = "cpu") -> tuple[DeepSDFDecoder, str]:
     """The decoder of a run folder (in eval mode) and its id."""
-    path = Path(run_dir) / DECODER_FILE
-    if not path.is_file():
-        raise RunError(f"{path}: no trained decoder here (expected {DECODER_FILE} written by `mvdeepsdf train-decoder`)")
+    path = open_storage(run_dir).member(DECODER_FILE)
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        payload = load_torch(run_dir, DECODER_FILE, "decoder checkpoint")
+    except FileNotFoundError:
+        raise RunError(f"{path}: no trained decoder here (expected {DECODER_FILE} written by `mvdeepsdf train-decoder`)") from None
+    try:
         config = DecoderConfig.from_dict(payload["config"])
         decoder = DeepSDFDecoder(config)
         decoder.load_state_dict(payload["state_dict"])
-    except (KeyError, RuntimeError, ValueError, EOFError) as exc:
+    except (KeyError, TypeError, RuntimeError, ValueError) as exc:
         raise RunError(f"{path}: not a valid decoder checkpoint: {exc}") from exc
     decoder.eval()
     return decoder.to(device), str(payload["decoder_id"])

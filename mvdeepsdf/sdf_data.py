@@ -35,7 +35,8 @@ import pyarrow.parquet as pq
 
 from data_manifests.manifest import MANIFEST_NAME, Manifest, ManifestError
 from data_manifests.schemas import KIND_KEY, SDF_SAMPLES, VERSION_KEY
-from data_manifests.shards import ShardInfo, sha256_file
+from data_manifests.shards import ShardInfo
+from data_manifests.storage import Location, LocalStorage, Storage, open_storage
 
 __all__ = ["SdfDataError", "SdfSamples", "load_sdf_samples", "shape_batches"]
 
@@ -57,7 +58,7 @@ class SdfSamples:
     having ``sdf >= 0``.
     """
 
-    sdf_dir: Path
+    sdf_dir: Path | str
     """The data set folder these samples were read from."""
     instance_ids: tuple[str, ...]
     """(J,) instance id of each shape; the index is the shape's code index."""
@@ -154,19 +155,19 @@ def shape_batches(num_shapes: int, shapes_per_batch: int, rng: np.random.Generat
 
 
 # -- reading --------------------------------------------------------------------------------------
-def _fail(sdf_dir: Path, message: str) -> SdfDataError:
+def _fail(sdf_dir: Storage, message: str) -> SdfDataError:
     return SdfDataError(f"SDF data set {sdf_dir}: {message}")
 
 
-def _load_manifest(sdf_dir: Path) -> Manifest:
+def _load_manifest(sdf_dir: Storage) -> Manifest:
+    if isinstance(sdf_dir, LocalStorage) and sdf_dir.root.exists() and not sdf_dir.root.is_dir():
+        raise _fail(sdf_dir, "not a folder (pass the folder holding manifest.json and the shards)")
     if not sdf_dir.exists():
         raise _fail(sdf_dir, "no such folder (write one with `pcgen sdf --out DIR`)")
-    if not sdf_dir.is_dir():
-        raise _fail(sdf_dir, "not a folder (pass the folder holding manifest.json and the shards)")
-    if not (sdf_dir / MANIFEST_NAME).is_file():
+    if not sdf_dir.is_file(MANIFEST_NAME):
         raise _fail(sdf_dir, f"no {MANIFEST_NAME} here; not an SDF data set (write one with `pcgen sdf --out DIR`)")
     try:
-        manifest = Manifest.load(sdf_dir)
+        manifest = Manifest.load(sdf_dir.location)
     except ManifestError as exc:
         raise _fail(sdf_dir, f"unreadable manifest: {exc}") from None
     if manifest.kind != SDF_SAMPLES.name:
@@ -180,15 +181,17 @@ def _load_manifest(sdf_dir: Path) -> Manifest:
     return manifest
 
 
-def _check_shard(sdf_dir: Path, path: Path, info: ShardInfo, verify_checksums: bool) -> pq.ParquetFile:
-    if not path.is_file():
+def _check_shard(sdf_dir: Storage, info: ShardInfo, verify_checksums: bool) -> pq.ParquetFile:
+    name = info.path
+    if not sdf_dir.is_file(name):
         raise _fail(sdf_dir, f"shard {info.path} is listed in the manifest but missing")
-    if path.stat().st_size != info.bytes:
-        raise _fail(sdf_dir, f"shard {info.path} has {path.stat().st_size} bytes, the manifest says {info.bytes}")
-    if verify_checksums and sha256_file(path) != info.sha256:
+    size = sdf_dir.size(name)
+    if size != info.bytes:
+        raise _fail(sdf_dir, f"shard {info.path} has {size} bytes, the manifest says {info.bytes}")
+    if verify_checksums and sdf_dir.sha256(name) != info.sha256:
         raise _fail(sdf_dir, f"shard {info.path}: sha256 does not match the manifest (corrupt or rewritten)")
     try:
-        pf = pq.ParquetFile(path)
+        pf = sdf_dir.parquet_file(name)
     except (OSError, pa.ArrowException) as exc:
         raise _fail(sdf_dir, f"shard {info.path} is not readable Parquet: {exc}") from None
     meta = pf.schema_arrow.metadata or {}
@@ -212,7 +215,7 @@ def _subset(n: int, cap: int | None, seed: int, instance_id: str) -> np.ndarray 
 
 
 def load_sdf_samples(
-    sdf_dir: str | Path,
+    sdf_dir: Location,
     *,
     splits: tuple[str, ...] = (),
     max_samples_per_shape: int | None = None,
@@ -222,7 +225,7 @@ def load_sdf_samples(
     """Read an SDF data set folder into :class:`SdfSamples`.
 
     Args:
-        sdf_dir: folder with ``manifest.json`` (kind ``"sdf"``, status ``"complete"``) and shards.
+        sdf_dir: folder or ``s3://`` prefix with ``manifest.json`` (kind ``"sdf"``, status ``"complete"``) and shards.
         splits: keep only rows whose ``split`` is one of these (empty: every row).
         max_samples_per_shape: keep at most this many samples of each mesh (a deterministic random
             subset; ``None``: all).
@@ -235,13 +238,13 @@ def load_sdf_samples(
             is inconsistent (lengths, non-finite values, no samples), an instance id repeats, or
             nothing is left after the split filter.
     """
-    root = Path(sdf_dir)
+    root = open_storage(sdf_dir)
     manifest = _load_manifest(root)
     if max_samples_per_shape is not None and max_samples_per_shape < 1:
         raise ValueError(f"max_samples_per_shape must be >= 1 or None, got {max_samples_per_shape}")
 
     # Pass 1: sizes only (scalar columns), to allocate the final array once.
-    files: list[tuple[Path, pq.ParquetFile]] = []
+    files: list[tuple[str, pq.ParquetFile]] = []
     selected: dict[str, int] = {}
     rows_meta: list[dict] = []
     sizes: list[int] = []
@@ -249,9 +252,8 @@ def load_sdf_samples(
         rel = PurePosixPath(info.path)
         if rel.is_absolute() or ".." in rel.parts or "\\" in info.path:
             raise _fail(root, f"shard path {info.path!r} leaves the folder")
-        path = root.joinpath(*rel.parts)
-        pf = _check_shard(root, path, info, verify_checksums)
-        files.append((path, pf))
+        pf = _check_shard(root, info, verify_checksums)
+        files.append((rel.name, pf))
         cols = ["instance_id", "num_samples", "split", "source", "mesh_sha256", "metres_per_unit"]
         table = pf.read(columns=cols)
         if table.num_rows != info.rows:
@@ -280,7 +282,7 @@ def load_sdf_samples(
 
     # Pass 2: fill, a few rows at a time.
     filled = np.zeros(len(sizes), dtype=bool)
-    for path, pf in files:
+    for shard_name, pf in files:
         for batch in pf.iter_batches(batch_size=_READ_BATCH_ROWS, columns=["instance_id", "num_samples", "xyz", "sdf"]):
             ids = batch.column("instance_id").to_pylist()
             nums = batch.column("num_samples").to_numpy()
@@ -292,14 +294,14 @@ def load_sdf_samples(
                 xyz = xyz_col[r].values.flatten().to_numpy(zero_copy_only=False).reshape(-1, 3)
                 sdf = sdf_col[r].values.to_numpy(zero_copy_only=False)
                 if len(xyz) != nums[r] or len(sdf) != nums[r]:
-                    raise _fail(root, f"shard {path.name}: instance {iid!r} has {len(xyz)} points and {len(sdf)} "
+                    raise _fail(root, f"shard {shard_name}: instance {iid!r} has {len(xyz)} points and {len(sdf)} "
                                 f"distances, num_samples says {nums[r]}")
                 keep = _subset(len(sdf), max_samples_per_shape, seed, iid)
                 if keep is not None:
                     xyz, sdf = xyz[keep], sdf[keep]
                 bad = ~(np.isfinite(xyz).all(axis=1) & np.isfinite(sdf))
                 if bad.any():
-                    raise _fail(root, f"shard {path.name}: instance {iid!r} has {int(bad.sum())} non-finite "
+                    raise _fail(root, f"shard {shard_name}: instance {iid!r} has {int(bad.sum())} non-finite "
                                 f"sample(s), first at index {int(np.argmax(bad))}")
                 positive = sdf >= 0
                 order = np.argsort(~positive, kind="stable")  # positive first, order kept
@@ -323,7 +325,7 @@ def load_sdf_samples(
         {k: row[k] for k in ("instance_id", "source", "split", "mesh_sha256", "metres_per_unit")} for row in rows_meta
     )
     return SdfSamples(
-        sdf_dir=root,
+        sdf_dir=root.location,
         instance_ids=tuple(row["instance_id"] for row in rows_meta),
         samples=samples,
         offsets=offsets,

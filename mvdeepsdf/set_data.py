@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
+from data_manifests.storage import Location
 from mvdeepsdf.distributed import rank_and_world
 from mvdeepsdf.fps import fps_fixed
 from mvdeepsdf.latent_shards import read_latents
@@ -70,7 +71,7 @@ def shards_for(shards: list, rank: int, world_size: int, worker: int, num_worker
     return mine[worker::num_workers]
 
 
-def _latents_by_key(folder: str | Path | None, whole_vehicle: bool) -> tuple[dict, int | None]:
+def _latents_by_key(folder: Location | None, whole_vehicle: bool) -> tuple[dict, int | None]:
     if folder is None:
         return {}, None
     table = read_latents(folder)
@@ -100,9 +101,9 @@ class SweepSetDataset(IterableDataset):
 
     def __init__(
         self,
-        sweeps: str | Path,
-        sweep_latents: str | Path,
-        targets: str | Path | None = None,
+        sweeps: Location,
+        sweep_latents: Location,
+        targets: Location | None = None,
         *,
         points_per_sweep: int = 256,
         split: str | None = None,

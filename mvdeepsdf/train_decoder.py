@@ -23,7 +23,7 @@ Each epoch visits every shape once, in a random order cut into batches of ``shap
 (the last one may be smaller), and draws ``samples_per_shape`` samples per shape (half positive,
 half negative, see :mod:`mvdeepsdf.sdf_data`), all from a generator seeded by ``(seed, epoch)``.
 
-Run folder::
+Run folder (a local folder or an ``s3://`` prefix; every file is written atomically)::
 
     RUN/config.json        resolved TrainDecoderConfig (written at the start)
     RUN/checkpoint.pt      latest checkpoint (decoder, codes, Adam state, epoch, RNG states), atomic
@@ -49,7 +49,6 @@ Rank 0 writes every file; all ranks read the checkpoint on resume.
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import logging
 import math
@@ -64,12 +63,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from data_manifests.atomic import atomic_write_bytes
+from data_manifests.storage import Location, Storage, open_storage
 from mvdeepsdf import __version__, distributed
 from mvdeepsdf.decoder import DECODER_PRESETS, DecoderConfig, DeepSDFDecoder, decoder_preset
 from mvdeepsdf.latent_shards import write_latents
 from mvdeepsdf.distributed import DistInfo
-from mvdeepsdf.runs import DECODER_FILE, RunError, save_decoder, weights_id
+from mvdeepsdf.runs import DECODER_FILE, RunError, load_torch, save_decoder, save_torch, weights_id
 from mvdeepsdf.sdf_data import SdfSamples, load_sdf_samples, shape_batches
 from mvdeepsdf.tracking import MetricsLog
 
@@ -255,8 +254,8 @@ class EpochStats:
 class TrainResult:
     """The outcome of :func:`train_decoder`."""
 
-    run_dir: Path
-    """The run folder."""
+    run_dir: Path | str
+    """The run folder (its URL for an ``s3://`` run)."""
     decoder_id: str
     """Id of the trained decoder (stored in every latent row)."""
     epochs: int
@@ -265,7 +264,7 @@ class TrainResult:
     """Mean clamped L1 of the last epoch."""
     instance_ids: tuple[str, ...]
     """(J,) the training shapes, in code order."""
-    latents_dir: Path
+    latents_dir: Path | str
     """RUN/latents."""
     seconds: float
     """Wall time of this call."""
@@ -287,14 +286,6 @@ def _reg_weight(cfg: TrainDecoderConfig, epoch: int) -> float:
 def _epoch_rng(seed: int, epoch: int) -> np.random.Generator:
     # 0x5DF: a domain tag, so these streams differ from the loader's subset streams.
     return np.random.default_rng([seed, 0x5DF, epoch])
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    atomic_write_bytes(path, data)
-
-
-def _atomic_json(path: Path, obj: Any) -> None:
-    _atomic_bytes(path, (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode())
 
 
 def _build(cfg: TrainDecoderConfig, num_shapes: int, device: torch.device) -> tuple[DeepSDFDecoder, nn.Embedding, torch.optim.Adam]:
@@ -402,7 +393,7 @@ def _train_epoch(
 
 # -- checkpoints ----------------------------------------------------------------------------------
 def _save_checkpoint(
-    run: Path, epoch: int, cfg: TrainDecoderConfig, data: SdfSamples, decoder: DeepSDFDecoder,
+    run: Storage, epoch: int, cfg: TrainDecoderConfig, data: SdfSamples, decoder: DeepSDFDecoder,
     codes: nn.Embedding, optimizer: torch.optim.Optimizer, shape_loss: np.ndarray, last_loss: float,
     rank_rng: list[dict[str, Any]] | None = None,
 ) -> None:
@@ -423,39 +414,34 @@ def _save_checkpoint(
     }
     if rank_rng is not None:
         payload["rank_rng"] = rank_rng
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    _atomic_bytes(run / CHECKPOINT_FILE, buf.getvalue())
-    log.info("checkpoint at epoch %d: %s", epoch, run / CHECKPOINT_FILE)
+    save_torch(run, CHECKPOINT_FILE, payload)
+    log.info("checkpoint at epoch %d: %s", epoch, run.member(CHECKPOINT_FILE))
 
 
-def _load_checkpoint(run: Path) -> dict[str, Any]:
-    path = run / CHECKPOINT_FILE
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, ValueError) as exc:
-        raise RunError(f"{path}: cannot read the checkpoint: {exc}") from exc
+def _load_checkpoint(run: Storage) -> dict[str, Any]:
+    path = run.member(CHECKPOINT_FILE)
+    payload = load_torch(run, CHECKPOINT_FILE, "train-decoder checkpoint")
     if not isinstance(payload, dict) or payload.get("format") != _CHECKPOINT_FORMAT:
         raise RunError(f"{path}: not a train-decoder checkpoint (format {_CHECKPOINT_FORMAT})")
     return payload
 
 
-def _check_resumable(run: Path, payload: dict[str, Any], cfg: TrainDecoderConfig, data: SdfSamples) -> None:
+def _check_resumable(run: Storage, payload: dict[str, Any], cfg: TrainDecoderConfig, data: SdfSamples) -> None:
     stored = payload["config"]
     now = cfg.to_dict()
     differ = sorted(k for k in now if k not in _RESUMABLE_FIELDS and stored.get(k) != now[k])
     if differ:
         detail = ", ".join(f"{k}: {stored.get(k)!r} -> {now[k]!r}" for k in differ)
-        raise RunError(f"{run / CHECKPOINT_FILE}: cannot resume with a different config ({detail})")
+        raise RunError(f"{run.member(CHECKPOINT_FILE)}: cannot resume with a different config ({detail})")
     if list(payload["instance_ids"]) != list(data.instance_ids) or payload["data_fingerprint"] != data.fingerprint:
-        raise RunError(f"{run / CHECKPOINT_FILE}: the SDF data differ from those the run was trained on ({data.sdf_dir})")
+        raise RunError(f"{run.member(CHECKPOINT_FILE)}: the SDF data differ from those the run was trained on ({data.sdf_dir})")
 
 
 # -- metrics --------------------------------------------------------------------------------------
 # -- the entry point ------------------------------------------------------------------------------
 def train_decoder(
-    sdf_dir: str | Path,
-    run_dir: str | Path,
+    sdf_dir: Location,
+    run_dir: Location,
     config: TrainDecoderConfig,
     *,
     resume: bool = False,
@@ -465,8 +451,8 @@ def train_decoder(
     """Train a DeepSDF decoder and one code per shape on an SDF data set; write the run folder.
 
     Args:
-        sdf_dir: an SDF data set folder (manifest.json of kind ``"sdf"`` and its shards).
-        run_dir: the run folder (created); see the module docstring for what it holds.
+        sdf_dir: an SDF data set folder or ``s3://`` prefix (manifest.json of kind ``"sdf"`` and its shards).
+        run_dir: the run folder or ``s3://`` prefix (created); see the module docstring for what it holds.
         config: the training config (``None`` fields are resolved from ``epochs``).
         resume: continue from ``run_dir/checkpoint.pt`` (a fresh start when there is none).
         on_epoch: called after every epoch (the CLI's progress bar).
@@ -484,14 +470,14 @@ def train_decoder(
     cfg = config.resolved()
     dist = distributed.setup(cfg.device)
     device = dist.device
-    run = Path(run_dir)
-    has_ckpt = (run / CHECKPOINT_FILE).is_file()
-    if not resume and (has_ckpt or (run / DECODER_FILE).is_file()):
+    run = open_storage(run_dir)
+    has_ckpt = run.is_file(CHECKPOINT_FILE)
+    if not resume and (has_ckpt or run.is_file(DECODER_FILE)):
         raise RunError(f"{run} already holds a training run; pass --resume to continue it or choose another --out")
     if data is None:
         data = load_sdf_samples(sdf_dir, splits=cfg.splits, max_samples_per_shape=cfg.max_samples_per_shape, seed=cfg.seed)
     if dist.is_main:
-        run.mkdir(parents=True, exist_ok=True)
+        run.make()
 
     decoder, codes, optimizer = _build(cfg, data.num_shapes, device)
     shape_loss = np.full(data.num_shapes, np.nan, dtype=np.float32)
@@ -511,10 +497,10 @@ def train_decoder(
     elif resume:
         log.warning("%s has no %s: starting from scratch", run, CHECKPOINT_FILE)
     if start_epoch > cfg.epochs:
-        raise RunError(f"{run / CHECKPOINT_FILE} is at epoch {start_epoch}, beyond epochs = {cfg.epochs}")
+        raise RunError(f"{run.member(CHECKPOINT_FILE)} is at epoch {start_epoch}, beyond epochs = {cfg.epochs}")
     distributed.barrier()  # every rank has checked and read the run folder before rank 0 writes to it
     if dist.is_main:
-        _atomic_json(run / CONFIG_FILE, cfg.to_dict())
+        run.write_atomic(CONFIG_FILE, (json.dumps(cfg.to_dict(), indent=2, allow_nan=False) + "\n").encode())
     log.info(
         "training %s decoder (%d parameters) on %d shapes, %d epochs, %d samples/shape, device %s%s",
         "x".join(map(str, (cfg.decoder.depth, cfg.decoder.width))), sum(p.numel() for p in decoder.parameters()),
@@ -556,7 +542,7 @@ def train_decoder(
             metrics.close()
 
     decoder.eval()
-    latents_dir = run / LATENTS_DIR
+    latents_dir = run.member(LATENTS_DIR)
     if dist.is_main:
         decoder_id = _write_outputs(run, cfg, data, decoder, codes, shape_loss, last_loss)
     else:
@@ -566,7 +552,7 @@ def train_decoder(
         raise RuntimeError(f"rank {dist.rank}: the decoder weights differ from rank 0's (a DDP synchronisation bug)")
     log.info("trained decoder %s: final loss %.5f, run folder %s", decoder_id, last_loss, run)
     return TrainResult(
-        run_dir=run, decoder_id=decoder_id, epochs=cfg.epochs, final_loss=last_loss,
+        run_dir=run.location, decoder_id=decoder_id, epochs=cfg.epochs, final_loss=last_loss,
         instance_ids=data.instance_ids, latents_dir=latents_dir, seconds=time.perf_counter() - t_start,
     )
 
@@ -587,7 +573,7 @@ def _restore_rng(payload: dict[str, Any], cfg: TrainDecoderConfig, dist: DistInf
 
 
 def _write_outputs(
-    run: Path, cfg: TrainDecoderConfig, data: SdfSamples, decoder: DeepSDFDecoder, codes: nn.Embedding,
+    run: Storage, cfg: TrainDecoderConfig, data: SdfSamples, decoder: DeepSDFDecoder, codes: nn.Embedding,
     shape_loss: np.ndarray, last_loss: float,
 ) -> str:
     """Write RUN/decoder.pt and RUN/latents (rank 0); returns the decoder id."""
@@ -596,7 +582,7 @@ def _write_outputs(
         extra={"sdf_dir": str(data.sdf_dir), "num_shapes": data.num_shapes, "final_loss": last_loss, "trainer": "train_decoder"},
     )
     write_latents(
-        run / LATENTS_DIR,
+        run.member(LATENTS_DIR),
         data.instance_ids,
         codes.weight.detach().cpu().numpy(),
         decoder_id=decoder_id,

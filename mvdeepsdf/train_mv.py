@@ -23,14 +23,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
-import io
 import logging
 import math
 import random
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -38,9 +36,10 @@ import torch
 from mvdeepsdf import distributed
 from mvdeepsdf.distributed import DistInfo
 from mvdeepsdf.mvnet import MVDeepSDF, MVNetConfig
-from mvdeepsdf.runs import RunError
+from data_manifests.storage import Location, open_storage
+from mvdeepsdf.runs import RunError, load_torch, save_torch
 from mvdeepsdf.set_data import SetBatch, SweepSetDataset, VehicleSet, collate_sets
-from mvdeepsdf.tracking import MetricsLog, atomic_bytes, atomic_json
+from mvdeepsdf.tracking import MetricsLog, atomic_json
 
 __all__ = ["TrainMVConfig", "MVEpoch", "train_mv", "load_mv_model", "MODEL_FILE", "CHECKPOINT_FILE"]
 
@@ -150,28 +149,26 @@ def _mse(model: torch.nn.Module, batch: SetBatch, device: torch.device) -> torch
     return torch.nn.functional.mse_loss(pred, batch.targets.to(device))
 
 
-def _save(path: Path, payload: dict) -> None:
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    atomic_bytes(path, buf.getvalue())
-
-
-def load_mv_model(run_dir: str | Path, device: str | torch.device = "cpu") -> MVDeepSDF:
-    """The trained set network of a run folder, in eval mode."""
-    path = Path(run_dir) / MODEL_FILE
-    if not path.is_file():
-        raise RunError(f"{path}: no trained MV-DeepSDF model (written by `mvdeepsdf train`)")
-    payload = torch.load(path, map_location="cpu", weights_only=True)
-    model = MVDeepSDF(MVNetConfig(**payload["net"]))
-    model.load_state_dict(payload["state_dict"])
+def load_mv_model(run_dir: Location, device: str | torch.device = "cpu") -> MVDeepSDF:
+    """The trained set network of a run folder (local or ``s3://``), in eval mode."""
+    path = open_storage(run_dir).member(MODEL_FILE)
+    try:
+        payload = load_torch(run_dir, MODEL_FILE, "MV-DeepSDF model")
+    except FileNotFoundError:
+        raise RunError(f"{path}: no trained MV-DeepSDF model (written by `mvdeepsdf train`)") from None
+    try:
+        model = MVDeepSDF(MVNetConfig(**payload["net"]))
+        model.load_state_dict(payload["state_dict"])
+    except (KeyError, TypeError, RuntimeError, ValueError) as exc:
+        raise RunError(f"{path}: not a valid MV-DeepSDF model: {exc}") from exc
     return model.eval().to(device)
 
 
 def train_mv(
-    sweeps: str | Path,
-    sweep_latents: str | Path,
-    targets: str | Path,
-    run_dir: str | Path,
+    sweeps: Location,
+    sweep_latents: Location,
+    targets: Location,
+    run_dir: Location,
     config: TrainMVConfig,
     *,
     device: str = "auto",
@@ -181,14 +178,15 @@ def train_mv(
 ) -> list[MVEpoch]:
     """Train, checkpoint every epoch, write RUN/model.pt; returns the epochs run now.
 
-    ``stop_after`` ends the run after that many epochs in this call (tests use it to interrupt).
+    Every folder may be local or an ``s3://`` prefix. ``stop_after`` ends the run after that many
+    epochs in this call (tests use it to interrupt).
     Under torchrun every rank calls this with the same arguments (see the module docstring).
     """
-    run = Path(run_dir)
+    run = open_storage(run_dir)
     dist = distributed.setup(device)
     dev = dist.device
     if dist.is_main:
-        run.mkdir(parents=True, exist_ok=True)
+        run.make()
     data = SweepSetDataset(
         sweeps, sweep_latents, targets, points_per_sweep=config.points_per_sweep,
         split=config.train_split, max_sweeps=config.max_sweeps,
@@ -211,20 +209,21 @@ def train_mv(
     model = MVDeepSDF(config.net).to(dev)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     start = 0
-    ckpt = run / CHECKPOINT_FILE
-    if resume and ckpt.is_file():
-        payload = torch.load(ckpt, map_location="cpu", weights_only=True)
-        if payload["config"] != config.to_dict():
+    ckpt = run.member(CHECKPOINT_FILE)
+    has_ckpt = run.is_file(CHECKPOINT_FILE)
+    if resume and has_ckpt:
+        payload = load_torch(run, CHECKPOINT_FILE, "MV-DeepSDF checkpoint")
+        if payload.get("config") != config.to_dict():
             raise RunError(f"{ckpt}: cannot resume with a different config")
         model.load_state_dict(payload["model"])
         optimizer.load_state_dict(payload["optimizer"])
         start = int(payload["epoch"])
         log.info("resuming %s after epoch %d", run, start)
-    elif not resume and ckpt.is_file():
+    elif not resume and has_ckpt:
         raise RunError(f"{run} already holds a training run; pass --resume to continue it or use another --out")
     distributed.barrier()  # every rank has checked and read the run folder before rank 0 writes to it
     if dist.is_main:
-        atomic_json(run / "config.json", config.to_dict())
+        atomic_json(run.member("config.json"), config.to_dict())
     net = distributed.wrap_ddp(model, dist)
 
     history: list[MVEpoch] = []
@@ -239,7 +238,7 @@ def train_mv(
             stats = MVEpoch(epoch, train_loss, val_loss, config.lr, len(train), time.perf_counter() - t0)
             if dist.is_main:
                 metrics.log(stats.row())
-                _save(ckpt, {"config": config.to_dict(), "model": model.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch})
+                save_torch(run, CHECKPOINT_FILE, {"config": config.to_dict(), "model": model.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch})
             distributed.barrier()  # a rank past this epoch implies its checkpoint is on disk
             history.append(stats)
             if on_epoch is not None:
@@ -247,7 +246,7 @@ def train_mv(
             if stop_after is not None and len(history) >= stop_after:
                 return history
     if dist.is_main:
-        _save(run / MODEL_FILE, {"net": config.net.to_dict(), "state_dict": model.state_dict(), "epochs": config.epochs})
+        save_torch(run, MODEL_FILE, {"net": config.net.to_dict(), "state_dict": model.state_dict(), "epochs": config.epochs})
     distributed.barrier()  # every rank returns once model.pt exists
     return history
 

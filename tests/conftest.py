@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import importlib.util
+import logging
 
 import numpy as np
 import pyarrow as pa
@@ -88,3 +90,33 @@ def surface_distance(vertices, faces, points):
     mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False)
     _, dist, _ = trimesh.proximity.closest_point(mesh, np.asarray(points, dtype=np.float64))
     return dist
+
+
+HAVE_MOTO = importlib.util.find_spec("moto") is not None and importlib.util.find_spec("flask") is not None
+BUCKET = "toolkit-tests"
+
+
+@pytest.fixture(scope="session")
+def s3():
+    """A moto S3 server on 127.0.0.1 (free port) with one bucket; the AWS variables point at it."""
+    if not HAVE_MOTO:
+        pytest.skip("moto is not installed: pip install 'moto[server]' (the test extra) to run the S3 tests")
+    from moto.server import ThreadedMotoServer
+    from pyarrow import fs as pafs
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    endpoint = f"http://{host}:{port}"
+    with pytest.MonkeyPatch.context() as mp:  # session scope: the monkeypatch fixture is per test
+        for key, value in {
+            "AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
+            "AWS_ENDPOINT_URL": endpoint, "AWS_EC2_METADATA_DISABLED": "true",
+        }.items():
+            mp.setenv(key, value)
+        mp.delenv("AWS_ENDPOINT_URL_S3", raising=False)
+        mp.delenv("AWS_PROFILE", raising=False)
+        pafs.S3FileSystem(endpoint_override=endpoint, region="us-east-1", allow_bucket_creation=True).create_dir(BUCKET)
+        yield f"s3://{BUCKET}"
+    server.stop()

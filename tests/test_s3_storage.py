@@ -1,22 +1,19 @@
 """Object storage: render, sdf, validate and fit-latents against a local S3 server (moto, loopback).
 
-A moto server is started for the module on a free port of 127.0.0.1 and stopped afterwards; the
-AWS variables point every S3 client at it (``AWS_ENDPOINT_URL``). The tests are skipped with a
-message when moto is not installed.
+The ``s3`` fixture (tests/conftest.py) starts a moto server on a free port of 127.0.0.1 for the
+test session; the tests are skipped with a message when moto is not installed.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-import logging
 
 import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
 from data_manifests import Manifest, StorageError, open_storage, validate_dataset
-from data_manifests.storage import ObjectStorage, read_table
+from data_manifests.storage import LocalStorage, ObjectStorage, read_bytes, read_table, write_bytes_atomic
 from pcgen.cli import app as pcgen_app
 from pcgen.job import render_dataset
 from pcgen.lidar import load_preset
@@ -24,35 +21,7 @@ from pcgen.meshes import resolve_meshes
 from pcgen.poses import PoseConfig
 from pcgen.render import RenderConfig
 
-HAVE_MOTO = importlib.util.find_spec("moto") is not None and importlib.util.find_spec("flask") is not None
-BUCKET = "toolkit-tests"
 runner = CliRunner()
-
-
-@pytest.fixture(scope="module")
-def s3():
-    """A moto S3 server on 127.0.0.1 (free port) with one bucket; the AWS variables point at it."""
-    if not HAVE_MOTO:
-        pytest.skip("moto is not installed: pip install 'moto[server]' (the test extra) to run the S3 tests")
-    from moto.server import ThreadedMotoServer
-    from pyarrow import fs as pafs
-
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
-    server.start()
-    host, port = server.get_host_and_port()
-    endpoint = f"http://{host}:{port}"
-    with pytest.MonkeyPatch.context() as mp:
-        for key, value in {
-            "AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
-            "AWS_ENDPOINT_URL": endpoint, "AWS_EC2_METADATA_DISABLED": "true",
-        }.items():
-            mp.setenv(key, value)
-        mp.delenv("AWS_ENDPOINT_URL_S3", raising=False)
-        mp.delenv("AWS_PROFILE", raising=False)
-        pafs.S3FileSystem(endpoint_override=endpoint, region="us-east-1", allow_bucket_creation=True).create_dir(BUCKET)
-        yield f"s3://{BUCKET}"
-    server.stop()
 
 
 def _config() -> RenderConfig:
@@ -75,6 +44,11 @@ def test_object_storage_members(s3):
     assert store.read_text("a.json") == "{}" and store.member("a.json") == f"{s3}/unit/a.json"
     with pytest.raises(FileNotFoundError):
         store.read_bytes("nope")
+    assert store.list_tree() == ["a.json", "b.parquet", "sub/c.parquet"] and store.list_tree("sub") == ["sub/c.parquet"]
+    assert store.is_dir("sub") and not store.is_dir("a.json") and not store.is_dir("nope")
+    assert store.child("sub").list() == ["c.parquet"] and read_bytes(f"{s3}/unit/sub/c.parquet") == b"y"
+    write_bytes_atomic(f"{s3}/unit/sub/d/e.pt", b"z")
+    assert store.child("sub").read_bytes("d/e.pt") == b"z"
     store.remove("b.parquet")
     store.remove("nope")  # missing: no error
     assert store.list() == ["a.json"]
@@ -84,6 +58,17 @@ def test_object_storage_members(s3):
         open_storage("s3://no-such-bucket-here/x").make()
     with pytest.raises(StorageError, match="needs a bucket"):
         open_storage("s3://")
+
+
+def test_local_storage_tree_members(tmp_path):
+    store = open_storage(tmp_path / "unit")
+    assert isinstance(store, LocalStorage) and store.list_tree() == [] and not store.is_dir("sub")
+    store.write_atomic("sub/deeper/c.bin", b"y")  # parent folders are made
+    store.write_atomic("a.json", b"{}")
+    assert store.list_tree() == ["a.json", "sub/deeper/c.bin"] and store.list_tree("sub") == ["sub/deeper/c.bin"]
+    assert store.is_dir("sub") and store.child("sub").list_tree() == ["deeper/c.bin"]
+    write_bytes_atomic(tmp_path / "unit" / "x" / "y.pt", b"z")
+    assert read_bytes(tmp_path / "unit" / "x" / "y.pt") == b"z" and not list((tmp_path / "unit" / "x").glob(".*"))
 
 
 def test_render_and_validate_on_s3_match_local_and_resume(s3, tmp_path):
