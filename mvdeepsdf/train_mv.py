@@ -80,6 +80,13 @@ class TrainMVConfig:
         d["net"] = self.net.to_dict()
         return d
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainMVConfig:
+        """The inverse of :meth:`to_dict` (unknown keys are an error)."""
+        d = dict(d)
+        net = MVNetConfig(**d.pop("net", {}))
+        return cls(net=net, **d)
+
 
 @dataclass(frozen=True)
 class MVEpoch:

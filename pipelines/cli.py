@@ -32,6 +32,7 @@ def run(
     device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda (default: the preset's).")] = None,
     workers: Annotated[Optional[int], typer.Option(help="Worker processes of the render and SDF jobs (default: the preset's).")] = None,
     threads: Annotated[Optional[int], typer.Option(help="torch CPU threads, 0: torch's default (default: the preset's).")] = None,
+    train_processes: Annotated[Optional[int], typer.Option(help="Train the decoder and MV-DeepSDF on this many local processes under torchrun (gloo on CPU, nccl on CUDA; default: the preset's, 1).")] = None,
 ) -> None:
     """Run the whole pipeline (split, render, meshes, SDF, decoder, latents, MV-DeepSDF, reconstruct, evaluate, report).
 
@@ -44,7 +45,7 @@ def run(
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("pipelines").setLevel(logging.INFO)
-    overrides = {"dataset": dataset, "device": device, "workers": workers, "threads": threads}
+    overrides = {"dataset": dataset, "device": device, "workers": workers, "threads": threads, "train_processes": train_processes}
     try:
         config = pipeline_preset(preset, **{k: v for k, v in overrides.items() if v is not None})
     except ValueError as exc:

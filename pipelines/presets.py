@@ -68,7 +68,10 @@ class PipelineConfig:
     workers: int = 2
     """Worker processes of the render and SDF jobs."""
     threads: int = 0
-    """torch CPU threads (0: torch's default)."""
+    """torch CPU threads (0: torch's default; per process under ``train_processes``)."""
+    train_processes: int = 1
+    """Processes of the decoder and MV-DeepSDF training stages: > 1 runs them under torchrun
+    (DistributedDataParallel, :mod:`pipelines.torchrun`); not part of any stage's hash."""
     device: str = "auto"
     """``auto``, ``cpu`` or ``cuda[:i]`` for training, fitting and meshing."""
     seed: int = 0
@@ -83,7 +86,7 @@ class PipelineConfig:
         if bad:
             raise ValueError(f"ablations {bad}: choose among {[v for v in MV_VARIANTS if v != 'full']}")
         for name in ("sdf_samples", "fit_batch", "mv_epochs", "mv_feature_size", "mv_first_width", "mv_points",
-                     "mesh_resolution", "chamfer_points", "workers"):
+                     "mesh_resolution", "chamfer_points", "workers", "train_processes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("study_sweep_counts", "study_points"):

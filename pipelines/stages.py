@@ -32,6 +32,7 @@ from typing import Any
 
 from data_manifests import DatasetDefinition, Manifest, assign_split, load_dataset_definition
 from pipelines.presets import PipelineConfig
+from pipelines.torchrun import train_under_torchrun
 
 __all__ = [
     "StageError",
@@ -45,6 +46,8 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 SPLIT_FILE = "split.json"
+LAUNCH_DIR = ".torchrun"
+"""Folder of the run (DIR/.torchrun) holding the job files of training stages run under torchrun."""
 
 
 class StageError(RuntimeError):
@@ -294,6 +297,10 @@ def _decoder_run(ctx: RunContext) -> dict[str, Any]:
             log.info("decoder: epoch %d/%d, loss %.5f", stats.epoch, stats.epochs, stats.loss)
 
     resume = ctx.path("decoder", CHECKPOINT_FILE).is_file()  # an interrupted run of this config
+    if ctx.config.train_processes > 1:
+        job = {"job": "decoder", "sdf": str(ctx.path("sdf")), "run": str(ctx.path("decoder")), "config": cfg.to_dict(),
+               "resume": resume}
+        return train_under_torchrun("decoder", [job], ctx.config.train_processes, ctx.path(LAUNCH_DIR), ctx.config.threads)[0]
     result = train_decoder(ctx.path("sdf"), ctx.path("decoder"), cfg, resume=resume, on_epoch=on_epoch)
     return {"decoder_id": result.decoder_id, "final_loss": result.final_loss, "shapes": len(result.instance_ids)}
 
@@ -372,17 +379,26 @@ def _mv_config(ctx: RunContext) -> dict[str, Any]:
 def _mv_run(ctx: RunContext) -> dict[str, Any]:
     from mvdeepsdf.train_mv import train_mv
 
-    out = {}
+    jobs = {}
     for method, spec in mv_methods(ctx.config).items():
-        cfg = _mv_train_config(ctx, spec["variant"])
+        jobs[method] = {"job": "mv", "sweeps": str(ctx.path("sweeps", spec["sweeps"])),
+                        "latents": str(ctx.path("latents", spec["latents"])), "targets": str(ctx.path("decoder", "latents")),
+                        "run": str(ctx.path("mv", method)), "config": _mv_train_config(ctx, spec["variant"]).to_dict(),
+                        "device": ctx.config.device, "resume": True}
+    if ctx.config.train_processes > 1:  # one torchrun launch trains every model
+        results = train_under_torchrun("train_mv", list(jobs.values()), ctx.config.train_processes, ctx.path(LAUNCH_DIR),
+                                       ctx.config.threads)
+        return {method: r for method, r in zip(jobs, results) if r}
+    out = {}
+    for method, job in jobs.items():
+        cfg = _mv_train_config(ctx, mv_methods(ctx.config)[method]["variant"])
         every = _every(cfg.epochs, 5)
 
         def on_epoch(e, method: str = method, epochs: int = cfg.epochs) -> None:
             if e.epoch % every == 0 or e.epoch == epochs:
                 log.info("train %s: epoch %d/%d, train MSE %.4g, val MSE %.4g", method, e.epoch, epochs, e.train_loss, e.val_loss)
 
-        history = train_mv(ctx.path("sweeps", spec["sweeps"]), ctx.path("latents", spec["latents"]),
-                           ctx.path("decoder", "latents"), ctx.path("mv", method), cfg, device=ctx.config.device,
+        history = train_mv(job["sweeps"], job["latents"], job["targets"], job["run"], cfg, device=job["device"],
                            resume=True, on_epoch=on_epoch)
         if history:
             out[method] = {"train_loss": history[-1].train_loss, "vehicles": history[-1].vehicles}

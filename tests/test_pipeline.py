@@ -123,6 +123,29 @@ def test_an_interrupted_stage_resumes_in_place(run, tmp_path):
     assert json.loads(stamp_path.read_text())["summary"]["decoder_id"] == decoder_id
 
 
+def test_training_stages_under_torchrun(run, tmp_path):
+    """--train-processes 2: the decoder and every MV-DeepSDF model trained by two gloo ranks equal the in-process ones."""
+    from mvdeepsdf.runs import load_decoder
+    from mvdeepsdf.train_mv import load_mv_model
+
+    config, out, _ = run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    for stage in ("decoder", "train_mv"):
+        (copy / "stages" / f"{stage}.json").unlink()
+    shutil.rmtree(copy / "decoder")
+    shutil.rmtree(copy / "mv")
+    result = run_pipeline(dataclasses.replace(config, train_processes=2), copy, until="train_mv")
+    assert result.ran == ("decoder", "train_mv")  # train_processes is in no stage's hash
+    assert json.loads((copy / "stages" / "train_mv.json").read_text())["summary"].keys() == set(METHODS[3:])
+    pairs = [(load_decoder(out / "decoder")[0], load_decoder(copy / "decoder")[0])]
+    pairs += [(load_mv_model(out / "mv" / m), load_mv_model(copy / "mv" / m)) for m in METHODS[3:]]
+    for one, two in pairs:
+        for (name, a), b in zip(one.state_dict().items(), two.state_dict().values()):
+            torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5, msg=name)
+    assert (copy / ".torchrun" / "train_mv.json").is_file()
+
+
 def test_until_stops_after_the_stage(run, tmp_path):
     config, out, _ = run
     copy = tmp_path / "run"

@@ -1,0 +1,128 @@
+"""The pipeline's training stages under torchrun: ``python -m pipelines run --train-processes N``.
+
+With ``train_processes`` > 1 the ``decoder`` and ``train_mv`` stages do not train in the pipeline's
+process: :func:`train_under_torchrun` writes the stage's jobs (inputs, run folder, the full training
+config of each; the MV-DeepSDF stage has one per model) to a JSON file and starts, once per stage, ``python -m torch.distributed.run --standalone
+--nproc-per-node N -m pipelines.torchrun SPEC``. Every rank runs :func:`main`, which calls
+:func:`mvdeepsdf.train_decoder.train_decoder` or :func:`mvdeepsdf.train_mv.train_mv` for each job
+(DistributedDataParallel, gloo on CPU, nccl on CUDA: :mod:`mvdeepsdf.distributed`); rank 0 writes
+the run folders and a small result file the stage reads back. The run folder is the one an
+in-process run writes, so stage hashes, resume and the later stages do not change; the weights
+equal an in-process run's up to the order of float sums (tests/test_distributed.py).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from data_manifests.atomic import atomic_write_text
+
+__all__ = ["train_under_torchrun", "main"]
+
+log = logging.getLogger("pipelines.torchrun")  # not __name__: that is "__main__" under -m
+
+_JOBS = ("decoder", "mv")
+
+
+def train_under_torchrun(
+    name: str, jobs: list[dict[str, Any]], processes: int, work_dir: Path, threads: int = 0,
+) -> list[dict[str, Any]]:
+    """Run training jobs, one after the other, on ``processes`` local ranks; returns rank 0's results.
+
+    Args:
+        name: names the job files (``WORK/<name>.json``, ``WORK/<name>.result.json``).
+        jobs: each ``{"job": "decoder", "sdf", "run", "config", "resume"}`` or ``{"job": "mv",
+            "sweeps", "latents", "targets", "run", "config", "device", "resume"}`` (paths as strings,
+            ``config`` the training config's ``to_dict()``).
+        processes: ranks to start (>= 1).
+        work_dir: where the job and result files go (created).
+        threads: torch CPU threads per rank (0: torchrun's default of one per rank).
+
+    Raises:
+        RuntimeError: torchrun exited with an error (its output went to this process's stderr).
+    """
+    bad = [j.get("job") for j in jobs if j.get("job") not in _JOBS]
+    if bad:
+        raise ValueError(f"job must be one of {_JOBS}, got {bad[0]!r}")
+    if processes < 1:
+        raise ValueError(f"processes must be >= 1, got {processes}")
+    work_dir.mkdir(parents=True, exist_ok=True)
+    spec_path = work_dir / f"{name}.json"
+    result_path = work_dir / f"{name}.result.json"
+    result_path.unlink(missing_ok=True)
+    spec = {"jobs": jobs, "threads": threads, "result": str(result_path)}
+    atomic_write_text(spec_path, json.dumps(spec, indent=2) + "\n")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={processes}",
+           "-m", "pipelines.torchrun", str(spec_path)]
+    env = dict(os.environ)
+    if threads > 0:
+        env["OMP_NUM_THREADS"] = str(threads)
+    log.info("%s: training on %d processes (torchrun)", name, processes)
+    code = subprocess.run(cmd, env=env).returncode
+    if code != 0 or not result_path.is_file():
+        raise RuntimeError(f"torchrun with {processes} processes failed (exit code {code}); see its output above "
+                           f"(job spec: {spec_path})")
+    return json.loads(result_path.read_text(encoding="utf-8"))
+
+
+def _train(spec: dict[str, Any]) -> dict[str, Any]:
+    """This rank's part of one job; the result every rank computes (rank 0's is written)."""
+    if spec["job"] == "decoder":
+        from mvdeepsdf.train_decoder import TrainDecoderConfig, train_decoder
+
+        cfg = TrainDecoderConfig.from_dict(spec["config"])
+
+        def on_decoder_epoch(stats) -> None:
+            if stats.epoch == stats.epochs or stats.epoch % max(stats.epochs // 10, 1) == 0:
+                log.info("decoder: epoch %d/%d, loss %.5f", stats.epoch, stats.epochs, stats.loss)
+
+        result = train_decoder(spec["sdf"], spec["run"], cfg, resume=spec["resume"], on_epoch=on_decoder_epoch)
+        return {"decoder_id": result.decoder_id, "final_loss": result.final_loss, "shapes": len(result.instance_ids)}
+    from mvdeepsdf.train_mv import TrainMVConfig, train_mv
+
+    cfg = TrainMVConfig.from_dict(spec["config"])
+
+    def on_mv_epoch(e) -> None:
+        if e.epoch == cfg.epochs or e.epoch % max(cfg.epochs // 5, 1) == 0:
+            log.info("train %s: epoch %d/%d, train MSE %.4g, val MSE %.4g", Path(spec["run"]).name, e.epoch,
+                     cfg.epochs, e.train_loss, e.val_loss)
+
+    history = train_mv(spec["sweeps"], spec["latents"], spec["targets"], spec["run"], cfg, device=spec["device"],
+                       resume=spec["resume"], on_epoch=on_mv_epoch)
+    return {"train_loss": history[-1].train_loss, "vehicles": history[-1].vehicles} if history else {}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """One rank (started by torchrun): ``python -m pipelines.torchrun SPEC``."""
+    from mvdeepsdf import distributed
+
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 1:
+        print("usage: python -m torch.distributed.run ... -m pipelines.torchrun SPEC.json", file=sys.stderr)
+        return 2
+    spec = json.loads(Path(args[0]).read_text(encoding="utf-8"))
+    rank = int(os.environ.get("RANK", "0"))
+    logging.basicConfig(level=logging.WARNING, format=f"%(asctime)s rank {rank} %(levelname)s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S")
+    logging.getLogger("pipelines").setLevel(logging.INFO if rank == 0 else logging.WARNING)
+    if spec.get("threads"):
+        import torch
+
+        torch.set_num_threads(int(spec["threads"]))
+    try:
+        results = [_train(job) for job in spec["jobs"]]
+        if distributed.is_main():
+            atomic_write_text(Path(spec["result"]), json.dumps(results, allow_nan=True) + "\n")
+    finally:
+        distributed.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
