@@ -213,7 +213,7 @@ def sdf(
 
 @app.command()
 def extract(
-    root: Annotated[str, typer.Argument(help="Input folder (KITTI: ROOT or ROOT/training); local only.")],
+    root: Annotated[str, typer.Argument(help="Input folder or s3://bucket/prefix (KITTI: ROOT or ROOT/training).")],
     out: Annotated[str, typer.Option("--out", help="Output folder (or s3://bucket/prefix) for shards, manifest.json and ground_truth/.")],
     fmt: Annotated[str, typer.Option("--format", help="kitti-tracking, kitti-object or tracks (the generic format).")] = "kitti-tracking",
     categories: Annotated[str, typer.Option(help="Comma-separated box categories to extract (case-insensitive).")] = "Car,Van",

@@ -172,5 +172,3 @@ def test_extract_on_s3_matches_local(s3, tmp_path):
         assert store.read_bytes(rel) == (local / rel).read_bytes() and store.sha256(rel) == sha
     r = runner.invoke(pcgen_app, args + ["--out", url])  # complete: nothing to do
     assert r.exit_code == 0 and "already complete" in r.output, r.output
-    r = runner.invoke(pcgen_app, ["extract", "s3://bucket/inputs", "--format", "tracks", "--out", str(tmp_path / "x")])
-    assert r.exit_code != 0 and "local folder" in r.output, r.output

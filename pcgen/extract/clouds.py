@@ -14,17 +14,21 @@ Supported (by suffix, case-insensitive):
 PCD and PLY are parsed here rather than by open3d, whose readers return uninitialised values for
 a truncated or malformed file instead of failing. Every format gives points (N, 3) float32 in the
 sensor frame (metres) and intensity (N,) float32 or None; points with a non-finite coordinate
-(e.g. organised clouds' NaN padding) are dropped.
+(e.g. organised clouds' NaN padding) are dropped. A file is a local path or an ``s3://`` URL, read
+whole through :mod:`data_manifests.storage` and decoded from its bytes.
 """
 
 from __future__ import annotations
 
+import io
+import os
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from pcgen.extract.items import ExtractError, where
+from data_manifests.storage import is_url, read_bytes
+from pcgen.extract.items import ExtractError, as_location, where
 from pcgen.extract.kitti import read_velodyne
 
 __all__ = ["CLOUD_SUFFIXES", "PointCloud", "read_point_cloud", "lzf_decompress"]
@@ -51,29 +55,35 @@ class PointCloud:
     """(N,) float32 intensity as recorded (KITTI: reflectance in [0, 1]), or None when absent."""
 
 
-def read_point_cloud(path: str | Path, bin_columns: int = 4, root: Path | None = None) -> PointCloud:
+def read_point_cloud(path: str | Path, bin_columns: int = 4, root: str | Path | None = None) -> PointCloud:
     """Read a ``.bin``, ``.npy``, ``.pcd`` or ``.ply`` point cloud (see the module docstring).
+
+    ``path`` and ``root`` are local paths or ``s3://`` URLs; messages name the file relative to ``root``.
 
     Raises:
         ExtractError: the file is missing, of an unknown type, or cannot be decoded (the message
             names the file).
+        OSError: an ``s3://`` file exists but cannot be fetched (a transient failure, not a bad frame).
     """
-    path = Path(path)
-    suffix = path.suffix.lower()
+    path = as_location(path)
+    given_suffix = PurePosixPath(os.fspath(path)).suffix
+    suffix = given_suffix.lower()
     name = where(path, root=root)
     if suffix not in CLOUD_SUFFIXES:
-        raise ExtractError(f"{name}: unknown point cloud type {path.suffix!r}; supported: {' '.join(CLOUD_SUFFIXES)}")
-    if not path.is_file():
-        raise ExtractError(f"{name}: point cloud file not found")
+        raise ExtractError(f"{name}: unknown point cloud type {given_suffix!r}; supported: {' '.join(CLOUD_SUFFIXES)}")
+    try:
+        data = read_bytes(path)
+    except (FileNotFoundError, IsADirectoryError):
+        raise ExtractError(f"{name}: point cloud file not found") from None
+    except OSError as exc:
+        if is_url(path):  # S3 unreachable or refusing says nothing of the frame: fail the task (Ray retries it)
+            raise
+        raise ExtractError(f"{name}: cannot read: {exc}") from None
     if suffix == ".bin":
-        points, intensity = read_velodyne(path, bin_columns, root)
+        points, intensity = read_velodyne(path, bin_columns, root, data)
     elif suffix == ".npy":
-        points, intensity = _read_npy(path, name)
+        points, intensity = _read_npy(data, name)
     else:
-        try:
-            data = path.read_bytes()
-        except OSError as exc:
-            raise ExtractError(f"{name}: cannot read: {exc}") from None
         records = _read_pcd(data, name) if suffix == ".pcd" else _read_ply(data, name)
         points, intensity = _xyz_intensity(records, name)
     finite = np.isfinite(points).all(axis=1)
@@ -86,9 +96,10 @@ def read_point_cloud(path: str | Path, bin_columns: int = 4, root: Path | None =
     )
 
 
-def _read_npy(path: Path, name: str) -> tuple[np.ndarray, np.ndarray | None]:
+def _read_npy(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """x, y, z (N, 3) and the intensity (column 4, or None) of the bytes of a ``.npy`` file."""
     try:
-        arr = np.load(path, allow_pickle=False)
+        arr = np.load(io.BytesIO(data), allow_pickle=False)
     except (OSError, ValueError) as exc:
         raise ExtractError(f"{name}: cannot read .npy: {exc}") from None
     if arr.ndim != 2 or arr.shape[1] < 3 or not np.issubdtype(arr.dtype, np.number):

@@ -9,15 +9,27 @@ track, ``problem`` on one frame) so that the job records them in the manifest li
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from data_manifests.storage import is_url
 from pcgen.job import InstanceError, JobError
 
-__all__ = ["ExtractError", "LayoutError", "FrameBox", "TrackItem", "where", "track_size", "track_category", "frame_sort_key"]
+__all__ = [
+    "ExtractError",
+    "LayoutError",
+    "FrameBox",
+    "TrackItem",
+    "as_location",
+    "where",
+    "track_size",
+    "track_category",
+    "frame_sort_key",
+]
 
 
 class ExtractError(InstanceError):
@@ -28,15 +40,32 @@ class LayoutError(JobError):
     """The input folder cannot be read at all (missing ROOT, wrong layout): a job-level error."""
 
 
-def where(path: str | Path, line: int | None = None, root: Path | None = None) -> str:
-    """``"label_02/0000.txt line 17"``: a file (relative to ``root`` when inside it) and a line."""
+def as_location(path: str | Path) -> Path | str:
+    """An input file's location as the readers keep it: the ``s3://`` URL as given, or a :class:`Path`."""
+    return os.fspath(path) if is_url(path) else Path(path)
+
+
+def _relative(path: str | Path, root: str | Path | None) -> str:
+    """``path`` relative to ``root`` when inside it (local paths or ``s3://`` URLs), else all of it."""
+    if is_url(path):
+        url, base = os.fspath(path), os.fspath(root).rstrip("/") if root is not None else None
+        return url[len(base) + 1:] if base and url.startswith(base + "/") else url
     p = Path(path)
     if root is not None:
         try:
             p = p.relative_to(root)
         except ValueError:
             pass
-    return f"{p.as_posix()} line {line}" if line is not None else p.as_posix()
+    return p.as_posix()
+
+
+def where(path: str | Path, line: int | None = None, root: str | Path | None = None) -> str:
+    """``"label_02/0000.txt line 17"``: a file (relative to ``root`` when inside it) and a line.
+
+    ``path`` and ``root`` are local paths or ``s3://`` URLs; a file outside ``root`` is named in full.
+    """
+    text = _relative(path, root)
+    return f"{text} line {line}" if line is not None else text
 
 
 @dataclass(frozen=True)
@@ -46,7 +75,7 @@ class FrameBox:
     frame_id: str
     """The source frame, as in its file name (KITTI: ``"000042"``)."""
     cloud_path: str
-    """Point cloud file of the frame, in sensor coordinates."""
+    """Point cloud file of the frame (a local path or an ``s3://`` URL), in sensor coordinates."""
     sensor_from_box: np.ndarray
     """(4, 4) float64 box pose: box frame (x heading, y left, z up, origin the box centre) to sensor frame."""
     label: str
@@ -66,7 +95,7 @@ class TrackItem:
     instance_id: str
     """Key of the vehicle in every shard, e.g. ``"kitti-tracking_0000_t0003"``."""
     source: str
-    """The label file the track comes from (the ``source`` column)."""
+    """The label file the track comes from, as a path or ``s3://`` URL (the ``source`` column)."""
     format: str
     """Input format name (``kitti-tracking``, ``kitti-object``, ``tracks``)."""
     track_id: str | None

@@ -22,7 +22,9 @@ is a failure. Beside the shards:
 Both are listed with their sha256 in the source record. The task returns their bytes with its rows
 and the parent process writes them atomically through the output's storage (a local folder or an
 ``s3://`` prefix) before the shard listing the vehicle is committed, so workers (e.g. Ray tasks on
-other machines) never need to see the output. The inputs (``ROOT``) must be a local folder.
+other machines) never need to see the output. The inputs (``ROOT``) are a local folder or an
+``s3://`` prefix: a task gets only its item (box poses and the scan locations, paths or URLs) and
+reads its scans itself, from that folder or from S3 (credentials and endpoint from its environment).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ import numpy as np
 import pyarrow as pa
 
 from data_manifests import SWEEPS, Manifest
-from data_manifests.storage import Location, is_url
+from data_manifests.storage import Location
 from pcgen.extract.clouds import read_point_cloud
 from pcgen.extract.config import ExtractConfig
 from pcgen.extract.crop import canonical_sensor_pose, crop_box
@@ -66,7 +68,7 @@ class ExtractPayload:
 
     config: ExtractConfig
     root: str
-    """The input layout folder (file names in messages are relative to it)."""
+    """The input layout folder, a path or an ``s3://`` URL (file names in messages are relative to it)."""
 
 
 def _npy_bytes(array: np.ndarray) -> bytes:
@@ -99,7 +101,7 @@ def extract_track(item: TrackItem, payload: ExtractPayload, split: str) -> tuple
     if item.problem is not None:
         raise ExtractError(item.problem)
     cfg = payload.config
-    root = Path(payload.root)
+    root = payload.root
     size = item.size_m
     metres_per_unit = size[0] / 2.0
     sweeps: list[RealSweep] = []
@@ -262,16 +264,15 @@ def extract_dataset(
     ``world_poses/``) are written there by this process, through the same storage as the shards.
     All vehicles get split ``split``. ``on_progress(done, total, instance_id)`` is called after each.
     ``executor`` (a :class:`data_manifests.ExecutorConfig`, e.g. Ray) replaces ``workers``; its
-    tasks read the scans under the plan's root, so every worker must see that (local) folder.
+    tasks read the scans under the plan's root, so every worker must see that folder (a local one
+    on every machine, or an ``s3://`` prefix with S3 credentials in the workers' environment).
 
     Raises:
-        LayoutError: the plan holds no vehicle, or its root is an ``s3://`` URL (inputs are local).
+        LayoutError: the plan holds no vehicle.
         JobError: the output folder holds another job.
     """
     if config.format != plan.format:
         raise ValueError(f"plan of format {plan.format!r} given with a config of format {config.format!r}")
-    if is_url(str(plan.root)):
-        raise LayoutError(f"{plan.root}: extraction reads its inputs from a local folder; download them first")
     if not plan.items:
         raise LayoutError(f"{plan.root}: no boxes of categories {', '.join(config.categories)} found")
     s = run_instance_job(

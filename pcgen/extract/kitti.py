@@ -19,6 +19,10 @@ A box becomes a ``sensor_from_box`` pose (see :mod:`pcgen.extract.geometry`):
 ``velo_from_rect @ rect_from_box``, with the box frame's axes heading ``(c, 0, -s)``, left
 ``(s, 0, c)`` and up ``(0, -1, 0)`` and its origin the box centre ``location - (0, h/2, 0)``.
 No yaw-only approximation: the small tilt between camera and LiDAR is kept.
+
+Every reader takes the file's location, a local path or an ``s3://`` URL (read through
+:mod:`data_manifests.storage`), or its bytes already read (``data``; the location then only names
+the file in messages).
 """
 
 from __future__ import annotations
@@ -29,8 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
+from data_manifests.storage import read_bytes
 from pcgen.extract.geometry import ROTATION_TOLERANCE, rigid_transform, rotation_error
-from pcgen.extract.items import ExtractError, where
+from pcgen.extract.items import ExtractError, as_location, where
 
 __all__ = [
     "KittiCalibration",
@@ -65,7 +70,7 @@ class KittiCalibration:
     """The calibration of one KITTI frame (object) or sequence (tracking)."""
 
     path: str
-    """The file it was read from."""
+    """The file it was read from (a path or an ``s3://`` URL)."""
     r_rect: np.ndarray
     """(3, 3) rectifying rotation of the reference camera (``R0_rect`` / ``R_rect``)."""
     tr_velo_to_cam: np.ndarray
@@ -88,19 +93,25 @@ class KittiCalibration:
         return np.linalg.inv(self.rect_from_velo)
 
 
-def read_calibration(path: str | Path, root: Path | None = None) -> KittiCalibration:
+def _text(path: Path | str, data: bytes | None) -> str:
+    """``data`` (or the file's bytes when None) decoded as UTF-8."""
+    return (read_bytes(path) if data is None else data).decode("utf-8")
+
+
+def read_calibration(path: str | Path, root: str | Path | None = None, data: bytes | None = None) -> KittiCalibration:
     """Read an object (``P0..P3, R0_rect, Tr_velo_to_cam``) or tracking (``R_rect, Tr_velo_cam``) calibration.
 
     Lines are ``KEY: numbers`` or ``KEY numbers``; unknown keys are kept only if numeric (P0..P3).
+    ``root`` (messages name the file relative to it) and ``data`` as in the module docstring.
 
     Raises:
         ExtractError: the file is missing or unreadable, a needed key is missing or has the wrong
             count of numbers, or a rotation is not one (the message names the file and line).
     """
-    path = Path(path)
+    path = as_location(path)
     name = where(path, root=root)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = _text(path, data)
     except FileNotFoundError:
         raise ExtractError(f"{name}: calibration file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -240,24 +251,28 @@ def _box(fields: list[str], start: int, kind: str) -> KittiBox | None:
     return KittiBox(height=h, width=w, length=l, location=(vals[3], vals[4], vals[5]), rotation_y=vals[6])
 
 
-def _read_lines(path: Path, root: Path | None) -> list[str]:
+def _read_lines(path: Path | str, root: str | Path | None, data: bytes | None) -> list[str]:
     try:
-        return path.read_text(encoding="utf-8").splitlines()
+        return _text(path, data).splitlines()
     except FileNotFoundError:
         raise ExtractError(f"{where(path, root=root)}: label file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ExtractError(f"{where(path, root=root)}: cannot read labels: {exc}") from None
 
 
-def read_object_labels(path: str | Path, root: Path | None = None) -> tuple[list[ObjectLabel], list[LabelProblem]]:
+def read_object_labels(
+    path: str | Path, root: str | Path | None = None, data: bytes | None = None
+) -> tuple[list[ObjectLabel], list[LabelProblem]]:
     """Every line of an object label file: the labels read and the lines that could not be.
+
+    ``root`` and ``data`` as for :func:`read_calibration`.
 
     Raises:
         ExtractError: only when the file itself cannot be read.
     """
-    path = Path(path)
+    path = as_location(path)
     labels, problems = [], []
-    for line_no, text in enumerate(_read_lines(path, root), start=1):
+    for line_no, text in enumerate(_read_lines(path, root, data), start=1):
         f = text.split()
         if not f:
             continue
@@ -284,15 +299,19 @@ def read_object_labels(path: str | Path, root: Path | None = None) -> tuple[list
     return labels, problems
 
 
-def read_tracking_labels(path: str | Path, root: Path | None = None) -> tuple[list[TrackingLabel], list[LabelProblem]]:
+def read_tracking_labels(
+    path: str | Path, root: str | Path | None = None, data: bytes | None = None
+) -> tuple[list[TrackingLabel], list[LabelProblem]]:
     """Every line of a tracking label file: the labels read and the lines that could not be.
+
+    ``root`` and ``data`` as for :func:`read_calibration`.
 
     Raises:
         ExtractError: only when the file itself cannot be read.
     """
-    path = Path(path)
+    path = as_location(path)
     labels, problems = [], []
-    for line_no, text in enumerate(_read_lines(path, root), start=1):
+    for line_no, text in enumerate(_read_lines(path, root, data), start=1):
         f = text.split()
         if not f:
             continue
@@ -351,28 +370,33 @@ def box_corners_rect(box: KittiBox) -> np.ndarray:
 
 
 # -- scans ----------------------------------------------------------------------------------------
-def read_velodyne(path: str | Path, columns: int = 4, root: Path | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """A ``.bin`` scan of float32 records of ``columns`` values: ``x y z [intensity ...]``.
+def read_velodyne(
+    path: str | Path, columns: int = 4, root: str | Path | None = None, data: bytes | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """A ``.bin`` scan of little-endian float32 records of ``columns`` values: ``x y z [intensity ...]``.
 
     Returns points (N, 3) float32 (sensor frame, metres) and intensity (N,) float32 (column 4;
-    None when ``columns`` is 3). Further columns are ignored.
+    None when ``columns`` is 3). Further columns are ignored, and so are 1 to 3 trailing bytes.
+    ``root`` and ``data`` as for :func:`read_calibration`.
 
     Raises:
         ExtractError: the file is missing or its size is not a whole number of records.
     """
-    path = Path(path)
+    path = as_location(path)
     if columns < 3:
         raise ValueError(f"a scan record needs at least 3 columns (x y z), got {columns}")
-    try:
-        raw = np.fromfile(path, dtype="<f4")
-    except FileNotFoundError:
-        raise ExtractError(f"{where(path, root=root)}: scan file not found") from None
-    except OSError as exc:
-        raise ExtractError(f"{where(path, root=root)}: cannot read scan: {exc}") from None
+    if data is None:
+        try:
+            data = read_bytes(path)
+        except FileNotFoundError:
+            raise ExtractError(f"{where(path, root=root)}: scan file not found") from None
+        except OSError as exc:
+            raise ExtractError(f"{where(path, root=root)}: cannot read scan: {exc}") from None
+    raw = np.frombuffer(data, dtype="<f4", count=len(data) // 4)
     if raw.size % columns:
         raise ExtractError(
             f"{where(path, root=root)}: {raw.size * 4} bytes is not a whole number of {columns}-float32 records "
             f"({columns * 4} bytes each)"
         )
     rec = raw.reshape(-1, columns)
-    return np.ascontiguousarray(rec[:, :3]), (np.ascontiguousarray(rec[:, 3]) if columns >= 4 else None)
+    return rec[:, :3].copy(), (rec[:, 3].copy() if columns >= 4 else None)  # copies: writable, C order

@@ -16,22 +16,24 @@ matrix, row-major (``p_world = M @ p_sensor``); the last row must be ``0 0 0 1``
 a rotation. The extraction records each sweep's ``world_from_box`` from it.
 
 Rows are located for messages as ``boxes.csv line N`` (the header is line 1) or ``boxes.parquet row N``
-(from 0).
+(from 0). ``ROOT`` is a local folder or an ``s3://`` prefix (:mod:`data_manifests.storage`).
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import math
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
+from data_manifests.storage import Storage, read_bytes, read_table
 from pcgen.extract.geometry import ROTATION_TOLERANCE, rotation_error
-from pcgen.extract.items import LayoutError, where
+from pcgen.extract.items import LayoutError, as_location, where
 
 __all__ = [
     "BOX_COLUMNS",
@@ -93,9 +95,10 @@ class RowProblem:
     """What is wrong, naming the file and line."""
 
 
-def find_table(root: Path, stem: str, required: bool) -> Path | None:
-    """``ROOT/<stem>.csv`` or ``ROOT/<stem>.parquet``; a LayoutError when both or (if required) neither exist."""
-    found = [p for p in (root / f"{stem}.csv", root / f"{stem}.parquet") if p.is_file()]
+def find_table(root: Storage, stem: str, required: bool) -> Path | str | None:
+    """The location of ``ROOT/<stem>.csv`` or ``ROOT/<stem>.parquet`` (a path, or a URL on S3);
+    a LayoutError when both or (if required) neither exist."""
+    found = [root.member(name) for name in (f"{stem}.csv", f"{stem}.parquet") if root.is_file(name)]
     if len(found) == 2:
         raise LayoutError(f"{root}: both {stem}.csv and {stem}.parquet exist; keep one")
     if not found:
@@ -105,15 +108,17 @@ def find_table(root: Path, stem: str, required: bool) -> Path | None:
     return found[0]
 
 
-def _rows(path: Path, columns: tuple[str, ...], root: Path) -> Iterator[tuple[str, dict[str, str]]]:
+def _rows(path: Path | str, columns: tuple[str, ...], root: Path | str) -> Iterator[tuple[str, dict[str, str]]]:
     """(location, {column: text}) per data row of a CSV or Parquet table; LayoutError for a bad header."""
+    path = as_location(path)
     name = where(path, root=root)
-    if path.suffix == ".csv":
+    if PurePosixPath(str(path)).suffix == ".csv":
         try:
-            f = open(path, newline="", encoding="utf-8-sig")  # a spreadsheet's BOM is not part of the header
+            data = read_bytes(path)
         except OSError as exc:
             raise LayoutError(f"{name}: cannot read: {exc}") from None
-        with f:
+        # Decoded as open(path, newline="", encoding="utf-8-sig") would: a spreadsheet's BOM is not part of the header.
+        with io.TextIOWrapper(io.BytesIO(data), encoding="utf-8-sig", newline="") as f:
             reader = csv.reader(f)
             try:
                 header = [h.strip() for h in next(reader)]
@@ -139,10 +144,9 @@ def _rows(path: Path, columns: tuple[str, ...], root: Path) -> Iterator[tuple[st
                 raise LayoutError(f"{name} line {reader.line_num}: cannot parse: {exc}") from None
         return
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     try:
-        table = pq.read_table(path)
+        table = read_table(path)
     except (OSError, pa.ArrowException) as exc:
         raise LayoutError(f"{name}: cannot read Parquet: {exc}") from None
     missing = [c for c in columns if c not in table.column_names]
@@ -167,8 +171,8 @@ def _number(row: dict[str, str], col: str) -> float:
     return v
 
 
-def read_boxes(path: Path, root: Path) -> tuple[list[BoxRow], list[RowProblem]]:
-    """The rows of a ``boxes`` table and the rows that could not be read (see the module docstring).
+def read_boxes(path: Path | str, root: Path | str) -> tuple[list[BoxRow], list[RowProblem]]:
+    """The rows of a ``boxes`` table (a path or URL; ``root`` its folder) and the rows that could not be read.
 
     Raises:
         LayoutError: the table cannot be read at all or lacks a required column.
@@ -196,8 +200,9 @@ def read_boxes(path: Path, root: Path) -> tuple[list[BoxRow], list[RowProblem]]:
     return boxes, problems
 
 
-def read_poses(path: Path, root: Path) -> tuple[dict[str, PoseRow], dict[str, str]]:
-    """Sensor poses by frame, and the frames whose pose row is unusable (frame -> message).
+def read_poses(path: Path | str, root: Path | str) -> tuple[dict[str, PoseRow], dict[str, str]]:
+    """Sensor poses by frame of a ``poses`` table (a path or URL; ``root`` its folder), and the frames
+    whose pose row is unusable (frame -> message).
 
     Raises:
         LayoutError: the table cannot be read at all or lacks a required column.
