@@ -97,6 +97,26 @@ def test_train_decoder_on_s3_matches_local_and_resumes(s3, tmp_path):
     assert r.exit_code == 2 and "no such folder" in r.output and f"{s3}/train/none" in r.output
 
 
+def test_train_decoder_under_torchrun_on_s3(s3, tmp_path):
+    """Two gloo ranks (pipelines.torchrun) read the SDF set from S3 and rank 0 writes the run folder there."""
+    from pipelines.torchrun import train_under_torchrun
+
+    sdf = write_sdf_dataset(tmp_path / "sdf", samples=2000)
+    cfg = train_preset("tiny", epochs=3, samples_per_shape=128, shapes_per_batch=2, checkpoint_every=1, device="cpu",
+                       tensorboard=False)
+    local = train_decoder(sdf, tmp_path / "run", cfg)
+    sdf_url, run_url = upload(sdf, f"{s3}/ddp/sdf"), f"{s3}/ddp/run"
+    job = {"job": "decoder", "sdf": sdf_url, "run": run_url, "config": cfg.to_dict(), "resume": False}
+    (result,) = train_under_torchrun("decoder", [job], 2, tmp_path / "launch", threads=1)
+    assert result["shapes"] == len(local.instance_ids)
+    one, two = load_decoder(tmp_path / "run")[0], load_decoder(run_url)[0]
+    for (name, a), b in zip(one.state_dict().items(), two.state_dict().values()):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5, msg=name)
+    run = open_storage(run_url)
+    assert [int(r["epoch"]) for r in _rows(run)] == [1, 2, 3] and run.is_file(CHECKPOINT_FILE)
+    assert read_latents(f"{run_url}/latents").instance_ids == local.instance_ids
+
+
 def test_train_mv_on_s3_matches_local_and_resumes(s3, sets, tmp_path):  # noqa: F811
     cfg = _cfg()
     train_mv(sets / "sweeps", sets / "sweep_latents", sets / "targets", tmp_path / "a", cfg)
