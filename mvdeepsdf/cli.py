@@ -28,9 +28,9 @@ def info(
 
 @app.command()
 def mesh(
-    latents: Annotated[str, typer.Option(help="Latents shard (.parquet) or latents folder (manifest.json + shards).")],
-    decoder: Annotated[str, typer.Option(help="Decoder run folder (holds decoder.pt).")],
-    out: Annotated[str, typer.Option(help="Output folder: one mesh per row, plus meshing.json.")],
+    latents: Annotated[str, typer.Option(help="Latents shard (.parquet) or latents folder (manifest.json + shards); a path or s3:// URL.")],
+    decoder: Annotated[str, typer.Option(help="Decoder run folder or s3:// prefix (holds decoder.pt).")],
+    out: Annotated[str, typer.Option(help="Output folder or s3:// prefix: one mesh per row, plus meshing.json (keeps the complete meshes of an earlier run with the same inputs).")],
     resolution: Annotated[int, typer.Option(help="Grid points per axis over [-bound, bound]^3.")] = 256,
     file_format: Annotated[str, typer.Option("--format", help="Mesh file format: ply or obj.")] = "ply",
     dense: Annotated[bool, typer.Option("--dense", help="Evaluate the whole grid (slow reference) instead of coarse-to-fine.")] = False,
@@ -40,12 +40,13 @@ def mesh(
     coarse_factor: Annotated[int, typer.Option(help="Coarse lattice spacing in grid steps (coarse-to-fine).")] = 4,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
 ) -> None:
-    """Mesh latent codes with a trained decoder: <instance_id>.ply (or <instance_id>_sweep<k>.ply) per row."""
+    """Mesh latent codes with a trained decoder: <instance_id>.ply (or <instance_id>_sweep<k>.ply) per row (resumes)."""
     import contextlib
     import logging
     import sys
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from data_manifests import StorageError
     from mvdeepsdf.mesh_job import MeshJobConfig, MeshJobError, mesh_latents
     from mvdeepsdf.meshing import MeshingConfig
     from mvdeepsdf.runs import RunError
@@ -73,12 +74,15 @@ def mesh(
 
         try:
             records = mesh_latents(latents, decoder, out, config, progress=progress)
-        except (MeshJobError, RunError) as exc:
+        except (MeshJobError, RunError, StorageError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)
     empty = [r for r in records if r.file is None]
-    evals = sum(r.evaluations for r in records)
-    typer.echo(f"wrote {len(records) - len(empty)} meshes to {out} ({evals} decoder evaluations)")
+    made = [r for r in records if not r.kept]
+    kept = len(records) - len(made)
+    evals = sum(r.evaluations for r in made)
+    typer.echo(f"wrote {sum(r.file is not None for r in made)} meshes to {out} ({evals} decoder evaluations)"
+               + (f"; kept {kept} from an earlier run" if kept else ""))
     if empty:
         for r in empty:
             typer.echo(f"no surface for {r.instance_id} (sweep {r.sweep_index}): {r.message}", err=True)
@@ -88,14 +92,14 @@ def mesh(
 @app.command("fit-latents")
 def fit_latents_cmd(
     sweeps: Annotated[str, typer.Option(help="Sweep data set folder or s3://bucket/prefix (written by `pcgen render`).")],
-    decoder: Annotated[str, typer.Option(help="Decoder run folder (holds decoder.pt).")],
+    decoder: Annotated[str, typer.Option(help="Decoder run folder or s3:// prefix (holds decoder.pt).")],
     out: Annotated[str, typer.Option(help="Output folder (or s3://bucket/prefix) for latents-*.parquet and manifest.json.")],
     protocol: Annotated[str, typer.Option(help="Fitting protocol: fast (default, tuned) or paper (800 iterations, 8000 samples).")] = "fast",
     stacked: Annotated[bool, typer.Option("--stacked", help="One latent per vehicle from all its sweeps stacked (DeepSDF+MS).")] = False,
     batch: Annotated[int, typer.Option(help="Latents optimised together in one forward/backward pass.")] = 16,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
     seed: Annotated[int, typer.Option(help="Global seed (each latent depends on it and its instance and sweep only).")] = 0,
-    init_latents: Annotated[str | None, typer.Option(help="Latents folder of the decoder's training codes (default: DECODER/latents when present).")] = None,
+    init_latents: Annotated[str | None, typer.Option(help="Latents folder or s3:// prefix of the decoder's training codes (default: DECODER/latents when present).")] = None,
     no_free_space: Annotated[bool, typer.Option("--no-free-space", help="No free-space samples on the sensor-to-hit segments (the paper's samples only).")] = False,
     max_rows: Annotated[int, typer.Option(help="Roll over to a new shard after this many latents.")] = 4096,
     threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default); 1 is often fastest on a busy machine.")] = 0,
@@ -107,7 +111,6 @@ def fit_latents_cmd(
 ) -> None:
     """Fit one DeepSDF latent per sweep (the paper's equation 1), or per vehicle with --stacked (resumes)."""
     import logging
-    from pathlib import Path
 
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -132,9 +135,9 @@ def fit_latents_cmd(
         run_on = ExecutorConfig(kind=executor, workers=workers, ray_address=ray_address)
         check_executor(run_on)
         config = FitJobConfig(
-            sweeps=sweeps, decoder=Path(decoder), out=out, protocol=PROTOCOLS[protocol], samples=samples,
+            sweeps=sweeps, decoder=decoder, out=out, protocol=PROTOCOLS[protocol], samples=samples,
             stacked=stacked, batch=batch, device=device, seed=seed,
-            init_latents=None if init_latents is None else Path(init_latents), max_rows=max_rows, overwrite=overwrite,
+            init_latents=init_latents, max_rows=max_rows, overwrite=overwrite,
             executor=run_on,
         )
     except (ValueError, ExecutorError) as exc:
@@ -316,12 +319,12 @@ def train_cmd(
 
 @app.command("reconstruct")
 def reconstruct_cmd(
-    sweeps: Annotated[str, typer.Option(help="Sweep folder (from `pcgen render`) of the vehicles to reconstruct.")],
-    decoder: Annotated[str, typer.Option(help="Decoder run folder (holds decoder.pt) the MV runs were trained against.")],
-    out: Annotated[str, typer.Option(help="Output folder: OUT/<method>/{latents,meshes}/, OUT/reconstruct.json.")],
-    model: Annotated[list[str] | None, typer.Option(help="MV-DeepSDF run folder (model.pt), as RUN or NAME=RUN (repeatable; the first bare RUN is named 'mvdeepsdf').")] = None,
-    latents: Annotated[str | None, typer.Option(help="Per-sweep latents folder (from `fit-latents`); default: fit them into OUT/sweep_latents (fast protocol).")] = None,
-    stacked_latents: Annotated[str | None, typer.Option(help="Stacked latents folder (from `fit-latents --stacked`) for the deepsdf_stacked baseline.")] = None,
+    sweeps: Annotated[str, typer.Option(help="Sweep folder or s3:// prefix (from `pcgen render`) of the vehicles to reconstruct.")],
+    decoder: Annotated[str, typer.Option(help="Decoder run folder or s3:// prefix (holds decoder.pt) the MV runs were trained against.")],
+    out: Annotated[str, typer.Option(help="Output folder or s3:// prefix: OUT/<method>/{latents,meshes}/, OUT/reconstruct.json.")],
+    model: Annotated[list[str] | None, typer.Option(help="MV-DeepSDF run folder or s3:// prefix (model.pt), as RUN or NAME=RUN (repeatable; the first bare RUN is named 'mvdeepsdf').")] = None,
+    latents: Annotated[str | None, typer.Option(help="Per-sweep latents folder or s3:// prefix (from `fit-latents`); default: fit them into OUT/sweep_latents (fast protocol).")] = None,
+    stacked_latents: Annotated[str | None, typer.Option(help="Stacked latents folder or s3:// prefix (from `fit-latents --stacked`) for the deepsdf_stacked baseline.")] = None,
     baseline: Annotated[list[str] | None, typer.Option(help="Baselines to produce (repeatable): deepsdf_best_single, deepsdf_stacked, mean_latent; default all (stacked needs --stacked-latents).")] = None,
     no_baselines: Annotated[bool, typer.Option("--no-baselines", help="Only the MV-DeepSDF runs.")] = False,
     resolution: Annotated[int, typer.Option(help="Marching-cubes grid points per axis over [-bound, bound]^3.")] = 128,
@@ -338,9 +341,9 @@ def reconstruct_cmd(
 ) -> None:
     """Reconstruct each vehicle with MV-DeepSDF and the baselines: one latent and one mesh per vehicle and method."""
     import logging
-    from pathlib import Path
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from data_manifests import StorageError
     from mvdeepsdf.fitting import FitJobError
     from mvdeepsdf.reconstruct import BASELINES, ReconstructConfig, ReconstructError, model_specs, reconstruct
     from mvdeepsdf.runs import RunError
@@ -352,9 +355,8 @@ def reconstruct_cmd(
         torch.set_num_threads(threads)
     try:
         config = ReconstructConfig(
-            sweeps=Path(sweeps), decoder=Path(decoder), out=Path(out), models=model_specs(model or []),
-            latents=None if latents is None else Path(latents),
-            stacked_latents=None if stacked_latents is None else Path(stacked_latents),
+            sweeps=sweeps, decoder=decoder, out=out, models=model_specs(model or []),
+            latents=latents, stacked_latents=stacked_latents,
             baselines=() if no_baselines else tuple(baseline or BASELINES), resolution=resolution,
             file_format=file_format.lower(), split=split, instances=tuple(instance or ()), max_sweeps=max_sweeps,
             points_per_sweep=points, batch=batch, device=device, seed=seed,
@@ -369,7 +371,7 @@ def reconstruct_cmd(
 
     try:
         result = reconstruct(config, progress=progress)
-    except (ReconstructError, RunError, SweepDataError, FitJobError, ValueError) as exc:
+    except (ReconstructError, RunError, SweepDataError, FitJobError, ValueError, StorageError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
     typer.echo(f"reconstructed {len(result.instances)} vehicles in {result.seconds:.1f} s -> {out}")
@@ -380,12 +382,12 @@ def reconstruct_cmd(
 
 @app.command("evaluate")
 def evaluate_cmd(
-    out: Annotated[str, typer.Option(help="Output folder: results.csv, results.md, per_vehicle.csv, evaluation.json, figures/.")],
-    methods: Annotated[list[str] | None, typer.Option("--methods", "--method", help="NAME=DIR: a method's meshes folder (repeatable; rows in this order).")] = None,
-    run: Annotated[str | None, typer.Option(help="A `mvdeepsdf reconstruct` output folder: evaluate all its methods (before any --methods).")] = None,
+    out: Annotated[str, typer.Option(help="Output folder or s3:// prefix: results.csv, results.md, per_vehicle.csv, evaluation.json, figures/.")],
+    methods: Annotated[list[str] | None, typer.Option("--methods", "--method", help="NAME=DIR: a method's meshes folder or s3:// prefix (repeatable; rows in this order).")] = None,
+    run: Annotated[str | None, typer.Option(help="A `mvdeepsdf reconstruct` output folder or s3:// prefix: evaluate all its methods (before any --methods).")] = None,
     protocol: Annotated[str, typer.Option(help="synthetic (Chamfer to ground-truth meshes) or wild (ACD and recall to the stacked sweeps).")] = "synthetic",
-    gt_meshes: Annotated[str | None, typer.Option(help="Folder of normalised ground-truth meshes <instance_id>.ply (`pcgen meshes export`); synthetic.")] = None,
-    sweeps: Annotated[str | None, typer.Option(help="Sweep folder: the ground truth of the wild protocol; drawn in the figures.")] = None,
+    gt_meshes: Annotated[str | None, typer.Option(help="Folder or s3:// prefix of normalised ground-truth meshes <instance_id>.ply (`pcgen meshes export`); synthetic.")] = None,
+    sweeps: Annotated[str | None, typer.Option(help="Sweep folder or s3:// prefix: the ground truth of the wild protocol; drawn in the figures.")] = None,
     points: Annotated[int, typer.Option(help="Points sampled on each mesh (the paper: 30000).")] = 30000,
     recall_threshold: Annotated[float, typer.Option(help="Wild: recall threshold t on the squared distance, squared canonical units (the paper: 0.1).")] = 0.1,
     recall_distance: Annotated[bool, typer.Option("--recall-distance", help="Wild: t bounds the distance, not the squared distance (the reading the paper's numbers support; see the README).")] = False,
@@ -399,7 +401,8 @@ def evaluate_cmd(
     import logging
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from mvdeepsdf.evaluate import EvalConfig, EvaluateError, evaluate
+    from data_manifests import StorageError
+    from mvdeepsdf.evaluate import EvalConfig, EvaluateError, evaluate, results_markdown
     from mvdeepsdf.reconstruct import ReconstructError, parse_named, read_reconstruction
     from mvdeepsdf.sweeps_io import SweepDataError
 
@@ -414,10 +417,10 @@ def evaluate_cmd(
         config = EvalConfig(protocol=protocol, points=points, recall_threshold=recall_threshold, recall_squared=not recall_distance, figures=figures,
                             instances=tuple(instance or ()), seed=seed, unit_sphere=unit_sphere)
         result = evaluate(pairs, out, config, gt_meshes=gt_meshes, sweeps=sweeps)
-    except (EvaluateError, ReconstructError, SweepDataError, ValueError) as exc:
+    except (EvaluateError, ReconstructError, SweepDataError, ValueError, StorageError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
-    typer.echo(result.files["results_md"].read_text())
+    typer.echo(results_markdown(result, config))
     typer.echo(f"wrote {out}/results.csv, results.md, per_vehicle.csv" + (", figures/" if "figures" in result.files else ""))
 
 

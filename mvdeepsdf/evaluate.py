@@ -28,6 +28,9 @@ Ground-truth meshes: a folder of normalised ``<instance_id>.ply`` (``pcgen meshe
 Output in ``out``: ``results.csv`` (one row per method), ``results.md`` (the paper's table),
 ``per_vehicle.csv``, ``evaluation.json`` (config and inputs) and ``figures/<instance_id>.png``
 (sweeps, each method's mesh, the ground truth), all written atomically.
+
+Every input folder (method meshes, ground-truth meshes, sweeps) and ``out`` may be a local folder
+or an ``s3://`` prefix (:mod:`data_manifests.storage`).
 """
 
 from __future__ import annotations
@@ -40,12 +43,15 @@ import logging
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
 
+from data_manifests.storage import Location, Storage, StorageError, open_storage
 from mvdeepsdf import __version__
+from mvdeepsdf.mesh_job import REPORT_NAME
+from mvdeepsdf.meshing import read_mesh
 from mvdeepsdf.metrics import (
     CHAMFER_POINTS,
     RECALL_THRESHOLD,
@@ -54,7 +60,7 @@ from mvdeepsdf.metrics import (
     sample_surface,
     statistical_outlier_removal,
 )
-from mvdeepsdf.tracking import atomic_bytes, atomic_json
+from mvdeepsdf.tracking import atomic_json
 
 __all__ = [
     "PROTOCOLS",
@@ -146,10 +152,10 @@ class MethodMeshes:
 
     name: str
     """Method name."""
-    folder: Path
-    """The folder the meshes are in."""
-    meshes: dict[str, list[tuple[int | None, Path]]]
-    """instance id -> its ``(sweep_index or None, file)`` meshes."""
+    folder: Path | str
+    """The folder (or ``s3://`` prefix) the meshes are in."""
+    meshes: dict[str, list[tuple[int | None, Path | str]]]
+    """instance id -> its ``(sweep_index or None, file)`` meshes (Paths, or ``s3://`` URLs)."""
 
     @property
     def per_sweep(self) -> bool:
@@ -207,73 +213,81 @@ class EvalResult:
     """Per vehicle and method."""
     instances: list[str] = field(default_factory=list)
     """The vehicles all methods were compared on."""
-    files: dict[str, Path] = field(default_factory=dict)
-    """``results_csv``, ``results_md``, ``per_vehicle_csv``, ``report`` and ``figures`` paths."""
+    files: dict[str, Path | str] = field(default_factory=dict)
+    """``results_csv``, ``results_md``, ``per_vehicle_csv``, ``report`` and ``figures`` paths (or URLs)."""
 
 
 # -- inputs ----------------------------------------------------------------------------------------
-def list_meshes(name: str, folder: str | Path) -> MethodMeshes:
-    """The meshes of one method folder (``meshing.json`` when present, else the file names).
-
-    ``folder`` may be the meshes folder or a method folder holding ``meshes/``.
-
-    Raises:
-        EvaluateError: a missing folder, or one without meshes.
-    """
-    root = Path(folder)
-    if (root / "meshes").is_dir() and not (root / "meshing.json").is_file():
-        root = root / "meshes"
-    if not root.is_dir():
-        raise EvaluateError(f"method {name!r}: {root} is not a folder")
-    meshes: dict[str, list[tuple[int | None, Path]]] = {}
-    report = root / "meshing.json"
-    if report.is_file():
+def _listed_meshes(name: str, root: Storage) -> dict[str, list[tuple[int | None, Path | str]]]:
+    """instance id -> ``(sweep_index, file)`` of a meshes folder, from ``meshing.json`` or the file names."""
+    meshes: dict[str, list[tuple[int | None, Path | str]]] = {}
+    report = root.member(REPORT_NAME)
+    if root.is_file(REPORT_NAME):
         try:
-            records = json.loads(report.read_text())["meshes"]
+            records = json.loads(root.read_text(REPORT_NAME))["meshes"]
         except (OSError, json.JSONDecodeError, KeyError) as exc:
             raise EvaluateError(f"{report}: unreadable meshing record: {exc}") from None
         for r in records:
             if r.get("file") is None:
                 log.warning("method %s: %s (sweep %s) has no mesh: %s", name, r["instance_id"], r.get("sweep_index"), r.get("message"))
                 continue
-            path = root / r["file"]
-            if not path.is_file():
+            if not root.is_file(r["file"]):
                 raise EvaluateError(f"{report} lists {r['file']}, which is missing")
-            meshes.setdefault(r["instance_id"], []).append((r.get("sweep_index"), path))
-    else:
-        for path in sorted(p for p in root.rglob("*") if p.suffix.lower() in MESH_SUFFIXES and p.is_file()):
-            stem = path.relative_to(root).with_suffix("").as_posix()
-            m = _SWEEP_FILE.match(stem)
-            iid, k = (m["id"], int(m["k"])) if m else (stem, None)
-            meshes.setdefault(iid, []).append((k, path))
-    if not meshes:
-        raise EvaluateError(f"method {name!r}: no meshes in {root}")
-    return MethodMeshes(name, root, meshes)
+            meshes.setdefault(r["instance_id"], []).append((r.get("sweep_index"), root.member(r["file"])))
+        return meshes
+    files = (PurePosixPath(n) for n in root.list_tree())
+    for rel in sorted((p for p in files if p.suffix.lower() in MESH_SUFFIXES), key=lambda p: p.parts):
+        stem = rel.with_suffix("").as_posix()
+        m = _SWEEP_FILE.match(stem)
+        iid, k = (m["id"], int(m["k"])) if m else (stem, None)
+        meshes.setdefault(iid, []).append((k, root.member(rel.as_posix())))
+    return meshes
 
 
-def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices (V, 3) float64, faces (F, 3) int64) of a mesh file, as stored (no processing).
+def list_meshes(name: str, folder: Location) -> MethodMeshes:
+    """The meshes of one method folder or ``s3://`` prefix (``meshing.json`` when present, else the file names).
+
+    ``folder`` may be the meshes folder or a method folder holding ``meshes/``.
 
     Raises:
-        EvaluateError: unreadable, or no faces.
+        EvaluateError: a missing folder, or one without meshes.
     """
-    import trimesh
-
     try:
-        mesh = trimesh.load(path, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many kinds
+        root = open_storage(folder)
+        if root.is_dir("meshes") and not root.is_file(REPORT_NAME):
+            root = root.child("meshes")
+        if not root.exists():
+            raise EvaluateError(f"method {name!r}: {root} is not a folder")
+        meshes = _listed_meshes(name, root)
+    except StorageError as exc:
+        raise EvaluateError(f"method {name!r}: {exc}") from None
+    if not meshes:
+        raise EvaluateError(f"method {name!r}: no meshes in {root}")
+    return MethodMeshes(name, root.location, meshes)
+
+
+def load_mesh(path: Location) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3) float64, faces (F, 3) int64) of a mesh file (a path or an ``s3://`` URL), as
+    stored (no processing).
+
+    Raises:
+        EvaluateError: missing, unreadable, or no faces.
+    """
+    try:
+        v, f = read_mesh(path)
+    except ValueError as exc:  # names the file
+        raise EvaluateError(str(exc)) from None
+    except OSError as exc:
         raise EvaluateError(f"{path}: cannot read mesh: {exc}") from None
-    v, f = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
     if len(f) == 0:
         raise EvaluateError(f"{path}: mesh has no faces")
     return v, f
 
 
-def _gt_mesh_path(gt: Path, instance_id: str) -> Path | None:
+def _gt_mesh_path(gt: Storage, instance_id: str) -> Path | str | None:
     for suffix in MESH_SUFFIXES:
-        p = gt / f"{instance_id}{suffix}"
-        if p.is_file():
-            return p
+        if gt.is_file(f"{instance_id}{suffix}"):
+            return gt.member(f"{instance_id}{suffix}")
     return None
 
 
@@ -302,7 +316,7 @@ def best_single(scores: Sequence[tuple[int | None, float, float | None]]) -> tup
     return min(scores, key=lambda s: s[1])
 
 
-def _stacked_sweeps(sweeps: Path, wanted: set[str] | None) -> dict[str, list[np.ndarray]]:
+def _stacked_sweeps(sweeps: Location, wanted: set[str] | None) -> dict[str, list[np.ndarray]]:
     from mvdeepsdf.sweeps_io import SweepReader
 
     out: dict[str, list[np.ndarray]] = {}
@@ -313,14 +327,16 @@ def _stacked_sweeps(sweeps: Path, wanted: set[str] | None) -> dict[str, list[np.
 
 
 def evaluate(
-    methods: Mapping[str, str | Path] | Sequence[tuple[str, str | Path]],
-    out: str | Path,
+    methods: Mapping[str, Location] | Sequence[tuple[str, Location]],
+    out: Location,
     config: EvalConfig | None = None,
     *,
-    gt_meshes: str | Path | None = None,
-    sweeps: str | Path | None = None,
+    gt_meshes: Location | None = None,
+    sweeps: Location | None = None,
 ) -> EvalResult:
     """Score every method's meshes and write the tables and figures (module docstring).
+
+    Every folder may be a local folder or an ``s3://`` prefix.
 
     Args:
         methods: method name -> meshes folder, in the order of the output rows.
@@ -344,23 +360,21 @@ def evaluate(
     if len(set(names)) != len(names):
         raise EvaluateError(f"method names given twice: {sorted({n for n in names if names.count(n) > 1})}")
     listed = [list_meshes(n, f) for n, f in items]
+    gt = _gt_storage(gt_meshes)
     if config.protocol == "synthetic":
-        if gt_meshes is None:
+        if gt is None:
             raise EvaluateError("the synthetic protocol needs --gt-meshes (a folder of <instance_id>.ply)")
-        gt = Path(gt_meshes)
-        if not gt.is_dir():
+        if not gt.exists():
             raise EvaluateError(f"{gt}: no such ground-truth mesh folder")
     elif sweeps is None:
         raise EvaluateError("the wild protocol needs --sweeps (the ground truth is the stacked sweeps)")
-    if config.unit_sphere:
-        if gt_meshes is None or not Path(gt_meshes).is_dir():
-            raise EvaluateError("unit-sphere units need the ground-truth meshes (--gt-meshes) for each vehicle's scale")
-        gt = Path(gt_meshes)
+    if config.unit_sphere and (gt is None or not gt.exists()):
+        raise EvaluateError("unit-sphere units need the ground-truth meshes (--gt-meshes) for each vehicle's scale")
 
     union = sorted({i for m in listed for i in m.meshes})
     if config.instances:
         union = [i for i in union if i in set(config.instances)]
-    stacked = _stacked_sweeps(Path(sweeps), set(union)) if sweeps is not None else {}
+    stacked = _stacked_sweeps(sweeps, set(union)) if sweeps is not None else {}
     if config.protocol == "synthetic" or config.unit_sphere:
         with_mesh = [i for i in union if _gt_mesh_path(gt, i) is not None]
     if config.protocol == "synthetic":
@@ -388,8 +402,8 @@ def evaluate(
                         m.name, lost, len(have_gt), len(common))
 
     result = EvalResult(protocol=config.protocol, instances=common)
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = open_storage(out)
+    out_dir.make()
     draw = set(common[: config.figures])
     panels: dict[str, dict[str, Any]] = {}
     for n_done, iid in enumerate(common, start=1):
@@ -428,6 +442,14 @@ def evaluate(
     return result
 
 
+def _gt_storage(gt_meshes: Location | None) -> Storage | None:
+    """The ground-truth mesh folder, or None when not given."""
+    try:
+        return None if gt_meshes is None else open_storage(gt_meshes)
+    except StorageError as exc:
+        raise EvaluateError(f"--gt-meshes: {exc}") from None
+
+
 # -- outputs ---------------------------------------------------------------------------------------
 def _csv(rows: list[dict[str, Any]], fields: list[str]) -> bytes:
     buf = io.StringIO()
@@ -462,9 +484,9 @@ def results_markdown(result: EvalResult, config: EvalConfig | None = None) -> st
     return "\n".join(lines)
 
 
-def _write(result: EvalResult, out: Path, config: EvalConfig, listed: list[MethodMeshes], panels: dict[str, dict[str, Any]],
-           gt_meshes: str | Path | None, sweeps: str | Path | None) -> dict[str, Path]:
-    files: dict[str, Path] = {}
+def _write(result: EvalResult, out: Storage, config: EvalConfig, listed: list[MethodMeshes], panels: dict[str, dict[str, Any]],
+           gt_meshes: Location | None, sweeps: Location | None) -> dict[str, Path | str]:
+    files: dict[str, Path | str] = {}
     wild = result.protocol == "wild"
     units = "unit_sphere" if config.unit_sphere else "canonical"
     if wild:
@@ -475,22 +497,23 @@ def _write(result: EvalResult, out: Path, config: EvalConfig, listed: list[Metho
         fields = ["method", "cd_mean", "cd_median", "n", "missing", "per_sweep", "protocol", "units"]
         rows = [{"method": m.method, "cd_mean": f"{m.mean:.6g}", "cd_median": f"{m.median:.6g}", "n": m.n,
                  "missing": m.missing, "per_sweep": m.per_sweep, "protocol": "synthetic", "units": units} for m in result.methods]
-    files["results_csv"] = out / "results.csv"
-    atomic_bytes(files["results_csv"], _csv(rows, fields))
+    files["results_csv"] = out.member("results.csv")
+    out.write_atomic("results.csv", _csv(rows, fields))
     key = "acd" if wild else "cd"
     vfields = ["method", "instance_id", key, "recall", "sweep_index", "candidates"]
     vrows = [{"method": v.method, "instance_id": v.instance_id, key: f"{SCALE * v.value:.6g}",
               "recall": "" if v.recall is None else f"{100 * v.recall:.6g}",
               "sweep_index": "" if v.sweep_index is None else v.sweep_index, "candidates": v.candidates} for v in result.vehicles]
-    files["per_vehicle_csv"] = out / "per_vehicle.csv"
-    atomic_bytes(files["per_vehicle_csv"], _csv(vrows, vfields))
-    files["results_md"] = out / "results.md"
-    atomic_bytes(files["results_md"], results_markdown(result, config).encode())
+    files["per_vehicle_csv"] = out.member("per_vehicle.csv")
+    out.write_atomic("per_vehicle.csv", _csv(vrows, vfields))
+    files["results_md"] = out.member("results.md")
+    out.write_atomic("results.md", results_markdown(result, config).encode())
     if panels:
-        files["figures"] = out / "figures"
+        files["figures"] = out.member("figures")
         for iid, panel in panels.items():
-            _figure(files["figures"] / f"{iid.replace('/', '__')}.png", iid, panel, [m.name for m in listed], config)
-    files["report"] = out / "evaluation.json"
+            name = f"figures/{iid.replace('/', '__')}.png"
+            out.write_atomic(name, _figure(iid, panel, [m.name for m in listed], config))
+    files["report"] = out.member("evaluation.json")
     atomic_json(files["report"], {
         "created_by": f"mvdeepsdf {__version__} evaluate",
         "config": config.to_dict(),
@@ -504,8 +527,8 @@ def _write(result: EvalResult, out: Path, config: EvalConfig, listed: list[Metho
     return files
 
 
-def _figure(path: Path, instance_id: str, panel: dict[str, Any], names: list[str], config: EvalConfig) -> None:
-    """One row of 3D scatter panels: the sweeps, each method's (best) mesh, the ground truth."""
+def _figure(instance_id: str, panel: dict[str, Any], names: list[str], config: EvalConfig) -> bytes:
+    """PNG bytes of one row of 3D scatter panels: the sweeps, each method's (best) mesh, the ground truth."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -546,5 +569,4 @@ def _figure(path: Path, instance_id: str, panel: dict[str, Any], names: list[str
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_bytes(path, buf.getvalue())
+    return buf.getvalue()

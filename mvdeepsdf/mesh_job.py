@@ -4,40 +4,58 @@ Input: a latents Parquet shard (:func:`data_manifests.schemas.latents_kind`) or 
 (``manifest.json`` + shards, read by :func:`mvdeepsdf.latent_shards.read_latents`), and a decoder
 run folder (:func:`mvdeepsdf.runs.load_decoder`). The latent size must match the decoder's (an
 error otherwise); a row whose ``decoder_id`` differs from the decoder's is meshed with a warning.
+Every input and the output may be a local folder (file) or an ``s3://`` prefix (object)
+(:mod:`data_manifests.storage`).
 
 Output, in ``out_dir``: ``<instance_id>.<fmt>`` for a whole-vehicle code (``sweep_index`` null),
 ``<instance_id>_sweep<k>.<fmt>`` for the code of sweep k, each written atomically, and
 ``meshing.json`` (written last, atomically): the resolved config, the decoder and its id, the
 input, and per mesh its file, evaluations, seconds, vertex / face / component counts, or why it is
 empty. A row with no surface on the grid writes no mesh file and is listed with its reason.
+
+Resume: every record carries ``input_hash``, the hash of everything its mesh depends on (decoder
+id, meshing settings, dense, format, the row's key and latent; not the device or the decoder
+chunk). While the job runs, ``meshing.partial.json`` lists the records done so far (rewritten
+atomically after each mesh, removed once ``meshing.json`` is written). A later job over the same
+folder keeps (``kept``) every row whose record from ``meshing.json`` or ``meshing.partial.json``
+has the same ``input_hash`` and whose mesh file is still there, and meshes the others; a record of
+a file this job re-makes is dropped before the file is touched, so a record never describes a file
+that another job has since rewritten.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+from pathlib import PurePosixPath
 from typing import Any
 
 import numpy as np
 
-from data_manifests.atomic import atomic_write_text
+from data_manifests.manifest import config_hash
 from data_manifests.schemas import KIND_KEY, LATENT_KINDS
+from data_manifests.storage import Location, Storage, StorageError, open_storage, read_table, split_member
 
 from mvdeepsdf.meshing import MESH_FORMATS, MeshingConfig, decoder_sdf, extract_mesh, extract_mesh_dense, write_mesh
 from mvdeepsdf.runs import load_decoder, resolve_device
+from mvdeepsdf.tracking import atomic_json
 
-__all__ = ["MeshJobError", "MeshJobConfig", "LatentRow", "MeshRecord", "REPORT_NAME", "read_latent_rows", "mesh_file_name", "mesh_latents"]
+__all__ = [
+    "MeshJobError", "MeshJobConfig", "LatentRow", "MeshRecord", "REPORT_NAME", "PARTIAL_NAME",
+    "read_latent_rows", "mesh_file_name", "mesh_latents",
+]
 
 log = logging.getLogger(__name__)
 
 REPORT_NAME = "meshing.json"
 """The job's record, written beside the meshes."""
+PARTIAL_NAME = "meshing.partial.json"
+"""The records of a job still running (or interrupted): what a resumed job may keep."""
 
 
 class MeshJobError(ValueError):
@@ -116,35 +134,55 @@ class MeshRecord:
     """Connected components of the mesh."""
     message: str = ""
     """Why no mesh was written; empty otherwise."""
+    input_hash: str = ""
+    """Hash of everything the mesh depends on (module docstring); a resumed job keeps a mesh whose hash matches."""
+    kept: bool = False
+    """The mesh (or its absence) was kept from an earlier job with the same ``input_hash``, not made again."""
 
 
-def read_latent_rows(path: str | os.PathLike[str]) -> list[LatentRow]:
-    """Rows of a latents shard file or of a latents folder (``manifest.json`` + shards).
+def _is_file(location: Location) -> bool:
+    """Whether ``location`` is a file (an S3 object), not a folder (prefix) or nothing."""
+    try:
+        store, name = split_member(location)
+    except StorageError:  # a bare bucket
+        return False
+    return bool(name) and store.is_file(name)
+
+
+def read_latent_rows(path: Location) -> list[LatentRow]:
+    """Rows of a latents shard file or of a latents folder (``manifest.json`` + shards); either a
+    local path or an ``s3://`` URL.
 
     Raises:
         MeshJobError: the path is missing, not a latents shard / folder, or unreadable.
     """
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     from data_manifests.manifest import ManifestError
 
     from mvdeepsdf.latent_shards import read_latents
 
-    p = Path(path)
-    if p.is_dir():
+    p = path
+    try:
+        folder = open_storage(path)
+        p = folder.location
+        is_file = _is_file(p)
+        is_folder = not is_file and folder.exists()
+    except StorageError as exc:
+        raise MeshJobError(f"{p}: {exc}") from None
+    if is_folder:
         try:
             t = read_latents(p)
-        except ManifestError as exc:
+        except (ManifestError, StorageError) as exc:
             raise MeshJobError(str(exc)) from None
         return [
             LatentRow(iid, None if s < 0 else int(s), k, z, d)
             for iid, s, k, z, d in zip(t.instance_ids, t.sweep_index, t.kind, t.latents, t.decoder_ids)
         ]
-    if not p.is_file():
+    if not is_file:
         raise MeshJobError(f"{p}: no such latents shard or folder")
     try:
-        table = pq.read_table(p)
+        table = read_table(p)
     except (OSError, pa.ArrowException) as exc:
         raise MeshJobError(f"{p}: not readable Parquet: {exc}") from None
     kind = (table.schema.metadata or {}).get(KIND_KEY)
@@ -174,28 +212,50 @@ def mesh_file_name(row: LatentRow, file_format: str) -> str:
     return f"{stem}.{file_format}"
 
 
-def _atomic_json(path: Path, data: Any) -> None:
-    atomic_write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
+def _input_hash(row: LatentRow, decoder_id: str, config: MeshJobConfig) -> str:
+    """Hash of everything the mesh of ``row`` depends on (not the device or the decoder chunk)."""
+    latent = np.ascontiguousarray(row.latent, dtype=np.float32)
+    return config_hash({
+        "decoder_id": decoder_id, "meshing": config.meshing.to_dict(), "dense": config.dense,
+        "file_format": config.file_format, "instance_id": row.instance_id, "sweep_index": row.sweep_index,
+        "kind": row.kind, "latent_size": int(latent.size), "latent_sha256": hashlib.sha256(latent.tobytes()).hexdigest(),
+    })
+
+
+def _earlier_records(store: Storage) -> list[MeshRecord]:
+    """The records of an earlier job in the folder: ``meshing.json``, else ``meshing.partial.json``."""
+    names = {f.name for f in dataclasses.fields(MeshRecord)}
+    for name in (REPORT_NAME, PARTIAL_NAME):
+        if not store.is_file(name):
+            continue
+        try:
+            data = json.loads(store.read_text(name))
+            return [MeshRecord(**{k: v for k, v in r.items() if k in names}) for r in data["meshes"] if r.get("input_hash")]
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            log.warning("%s: unreadable record of an earlier job (%s); meshing every row again", store.member(name), exc)
+            return []
+    return []
 
 
 def mesh_latents(
-    latents: str | os.PathLike[str],
-    decoder_run: str | os.PathLike[str],
-    out_dir: str | os.PathLike[str],
+    latents: Location,
+    decoder_run: Location,
+    out_dir: Location,
     config: MeshJobConfig | None = None,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> list[MeshRecord]:
-    """Mesh every selected row of ``latents`` with the decoder of ``decoder_run`` into ``out_dir``.
+    """Mesh every selected row of ``latents`` with the decoder of ``decoder_run`` into ``out_dir``;
+    keeps the complete meshes of an earlier job with the same inputs (module docstring).
 
     Args:
-        latents: a latents shard file or folder.
-        decoder_run: a decoder run folder (``decoder.pt``).
-        out_dir: where the meshes and ``meshing.json`` go (created).
+        latents: a latents shard file or folder, or its ``s3://`` URL.
+        decoder_run: a decoder run folder (``decoder.pt``) or ``s3://`` prefix.
+        out_dir: where the meshes and ``meshing.json`` go (created): a folder or an ``s3://`` prefix.
         config: the job; defaults to :class:`MeshJobConfig`'s.
         progress: called as ``progress(done, total, file_name)`` after each row.
 
     Returns:
-        One :class:`MeshRecord` per meshed row, in input order.
+        One :class:`MeshRecord` per meshed row, in input order (``kept`` for those kept).
 
     Raises:
         MeshJobError: no rows selected, a latent size that does not match the decoder, or two
@@ -239,31 +299,57 @@ def mesh_latents(
             )
         seen[name] = r
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    store = open_storage(out_dir)
+    out = store.location
+    store.make()
+    hashes = [_input_hash(r, decoder_id, config) for r in rows]
+    earlier = {rec.input_hash: rec for rec in _earlier_records(store)}
+    keep = {
+        h: dataclasses.replace(earlier[h], kept=True) for name, h in zip(names, hashes)
+        if h in earlier and (earlier[h].file is None or (earlier[h].file == name and store.is_file(name)))
+    }
+    remake = {name for name, h in zip(names, hashes) if h not in keep}
+    # Records stay valid unless their file is about to be rewritten; the partial record is written
+    # before the old report goes and before any mesh file is touched.
+    done = {h: rec for h, rec in earlier.items() if rec.file not in remake} | keep
+
+    def save_partial() -> None:
+        atomic_json(store.member(PARTIAL_NAME), {"created_by": "mvdeepsdf mesh", "status": "in_progress",
+                                                 "meshes": [dataclasses.asdict(rec) for rec in done.values()]})
+
+    if keep:
+        log.info("%s: keeping %d of %d meshes from an earlier job with the same inputs", out, len(keep), len(rows))
+    save_partial()
+    store.remove(REPORT_NAME)
     extract = extract_mesh_dense if config.dense else extract_mesh
     records: list[MeshRecord] = []
     t0 = time.perf_counter()
-    for n_done, (name, r) in enumerate(zip(names, rows), start=1):
-        result = extract(decoder_sdf(decoder, r.latent, chunk_size=config.decoder_chunk), config.meshing)
-        if result.is_empty:
-            log.warning("%s: %s", name, result.message)
+    for n_done, (name, r, h) in enumerate(zip(names, rows, hashes), start=1):
+        if h in keep:
+            records.append(keep[h])
         else:
-            write_mesh(out / name, result.vertices, result.faces, config.file_format)
-        records.append(
-            MeshRecord(
-                instance_id=r.instance_id,
-                sweep_index=r.sweep_index,
-                kind=r.kind,
-                file=None if result.is_empty else name,
-                evaluations=result.evaluations,
-                seconds=round(result.seconds, 4),
-                vertices=len(result.vertices),
-                faces=len(result.faces),
-                components=result.num_components(),
-                message=result.message,
+            result = extract(decoder_sdf(decoder, r.latent, chunk_size=config.decoder_chunk), config.meshing)
+            if result.is_empty:
+                log.warning("%s: %s", name, result.message)
+            else:
+                write_mesh(store.member(name), result.vertices, result.faces, config.file_format)
+            records.append(
+                MeshRecord(
+                    instance_id=r.instance_id,
+                    sweep_index=r.sweep_index,
+                    kind=r.kind,
+                    file=None if result.is_empty else name,
+                    evaluations=result.evaluations,
+                    seconds=round(result.seconds, 4),
+                    vertices=len(result.vertices),
+                    faces=len(result.faces),
+                    components=result.num_components(),
+                    message=result.message,
+                    input_hash=h,
+                )
             )
-        )
+            done[h] = records[-1]
+            save_partial()
         if progress is not None:
             progress(n_done, len(rows), name)
 
@@ -277,6 +363,7 @@ def mesh_latents(
         "seconds": round(time.perf_counter() - t0, 3),
         "meshes": [dataclasses.asdict(rec) for rec in records],
     }
-    _atomic_json(out / REPORT_NAME, report)
+    atomic_json(store.member(REPORT_NAME), report)
+    store.remove(PARTIAL_NAME)
     log.info("meshed %d rows into %s (%d without a surface)", len(records), out, sum(rec.file is None for rec in records))
     return records

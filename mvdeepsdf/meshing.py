@@ -44,19 +44,20 @@ meaningful for ``|sdf| < delta``; keep ``safety * sqrt(3) * c * h`` below it (c 
 from __future__ import annotations
 
 import dataclasses
+import io
 import logging
 import math
 import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
 import torch
 
-from data_manifests.atomic import atomic_write_bytes
+from data_manifests.storage import Location, read_bytes, split_member
 
 __all__ = [
     "SdfFn",
@@ -68,7 +69,9 @@ __all__ = [
     "extract_mesh",
     "grid_coordinates",
     "connected_components",
+    "encode_mesh",
     "write_mesh",
+    "read_mesh",
     "MESH_FORMATS",
 ]
 
@@ -520,29 +523,62 @@ def connected_components(faces: np.ndarray, num_vertices: int) -> tuple[int, np.
     return int(len(first)), order[inverse].astype(np.int64)
 
 
-def write_mesh(path: str | os.PathLike[str], vertices: np.ndarray, faces: np.ndarray, file_format: str | None = None) -> Path:
-    """Write a triangle mesh as PLY (binary) or OBJ, atomically (temporary file, then rename).
+def encode_mesh(vertices: np.ndarray, faces: np.ndarray, file_format: str) -> bytes:
+    """The bytes of a triangle mesh file: PLY (binary) or OBJ, as :func:`write_mesh` writes them.
+
+    Raises:
+        ValueError: an unknown format, or no faces.
+    """
+    import trimesh
+
+    fmt = file_format.lower()
+    if fmt not in MESH_FORMATS:
+        raise ValueError(f"unsupported mesh format {fmt!r}; use one of {MESH_FORMATS}")
+    if len(faces) == 0:
+        raise ValueError("refusing to write an empty mesh")
+    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), process=False)
+    data = mesh.export(file_type=fmt)
+    return data.encode() if isinstance(data, str) else data
+
+
+def write_mesh(location: Location, vertices: np.ndarray, faces: np.ndarray, file_format: str | None = None) -> Path | str:
+    """Write a triangle mesh as PLY (binary) or OBJ, atomically (local: temporary file, then rename;
+    ``s3://``: one complete upload; :mod:`data_manifests.storage`).
 
     Args:
-        path: output file; its suffix gives the format unless ``file_format`` is given.
+        location: output file, a path or an ``s3://`` URL; its suffix gives the format unless
+            ``file_format`` is given.
         vertices: (V, 3) float, canonical frame.
         faces: (F, 3) int.
         file_format: ``"ply"`` or ``"obj"``.
 
     Returns:
-        The path written.
+        The location written (a Path, or the URL).
+    """
+    store, name = split_member(location)
+    fmt = (file_format or PurePosixPath(name).suffix.lstrip(".")).lower()
+    try:
+        data = encode_mesh(vertices, faces, fmt)
+    except ValueError as exc:
+        raise ValueError(f"{store.member(name)}: {exc}") from None
+    store.write_atomic(name, data)
+    return store.member(name)
+
+
+def read_mesh(location: Location) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3) float64, faces (F, 3) int64) of a mesh file (a path or an ``s3://`` URL), as
+    stored (no processing); the suffix gives the format.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: not a readable mesh of its format.
     """
     import trimesh
 
-    path = Path(path)
-    fmt = (file_format or path.suffix.lstrip(".")).lower()
-    if fmt not in MESH_FORMATS:
-        raise ValueError(f"unsupported mesh format {fmt!r} for {path}; use one of {MESH_FORMATS}")
-    if len(faces) == 0:
-        raise ValueError(f"{path}: refusing to write an empty mesh")
-    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), process=False)
-    data = mesh.export(file_type=fmt)
-    if isinstance(data, str):
-        data = data.encode()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return atomic_write_bytes(path, data)
+    data = read_bytes(location)
+    suffix = PurePosixPath(os.fspath(location)).suffix.lstrip(".").lower()
+    try:
+        mesh = trimesh.load(io.BytesIO(data), file_type=suffix, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many kinds
+        raise ValueError(f"{location}: cannot read mesh: {exc}") from None
+    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)

@@ -23,6 +23,11 @@ Output layout (all files atomic; ``reconstruct.json`` written last)::
     OUT/<method>/latents/             latents folder (not for deepsdf_best_single / _stacked)
     OUT/<method>/meshes/              <instance_id>.ply (or _sweep<k>.ply) + meshing.json
 
+Every input (sweeps, decoder, MV-DeepSDF runs, latents) and the output may be a local folder or an
+``s3://`` prefix (:mod:`data_manifests.storage`). A re-run into the same output resumes: the
+per-sweep latents fit resumes (:func:`mvdeepsdf.fitting.run_fit_job`) and meshes whose inputs did
+not change are kept (:func:`mvdeepsdf.mesh_job.mesh_latents`).
+
 All geometry is in the canonical vehicle frame.
 """
 
@@ -31,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import re
 import time
 from collections.abc import Callable, Sequence
@@ -42,6 +48,7 @@ import numpy as np
 import torch
 
 from data_manifests.manifest import ManifestError
+from data_manifests.storage import Location, is_url, open_storage
 from mvdeepsdf import __version__
 from mvdeepsdf.fitting import PROTOCOLS, FitJobConfig, run_fit_job
 from mvdeepsdf.latent_shards import LatentTable, read_latents, write_latents
@@ -81,42 +88,50 @@ class ReconstructError(ValueError):
     """Inputs of a reconstruction that do not fit together; the message names the folder."""
 
 
+def _location(value: Location) -> Path | str:
+    """A local path as a :class:`~pathlib.Path`, an ``s3://`` URL as the URL string (as given)."""
+    return os.fspath(value) if is_url(value) else Path(value)
+
+
 @dataclass(frozen=True)
 class ModelSpec:
     """One MV-DeepSDF run to reconstruct with."""
 
     name: str
     """Method name (a folder name in the output and the ``method`` of the evaluation)."""
-    run: Path
-    """MV-DeepSDF run folder (holds ``model.pt``; its ``config.json`` gives points per sweep)."""
+    run: Path | str
+    """MV-DeepSDF run folder or ``s3://`` prefix (holds ``model.pt``; its ``config.json`` gives points per sweep)."""
 
 
-def parse_named(value: str, default_name: str) -> tuple[str, Path]:
-    """``"NAME=PATH"`` -> (NAME, PATH); a bare ``"PATH"`` (or an existing path holding ``=``) -> (default_name, PATH)."""
-    if "=" in value and not Path(value).exists():
+def parse_named(value: str, default_name: str) -> tuple[str, Path | str]:
+    """``"NAME=PATH"`` -> (NAME, PATH); a bare ``"PATH"`` (or an existing path holding ``=``) -> (default_name, PATH).
+
+    PATH is a :class:`~pathlib.Path`, or an ``s3://`` URL string.
+    """
+    if "=" in value and not is_url(value) and not Path(value).exists():
         name, path = value.split("=", 1)
         if not _NAME.match(name):
             raise ReconstructError(f"{value!r}: method name {name!r} must be letters, digits, '_', '.', '+' or '-'")
-        return name, Path(path)
-    return default_name, Path(value)
+        return name, _location(path)
+    return default_name, _location(value)
 
 
 @dataclass(frozen=True)
 class ReconstructConfig:
     """Everything ``mvdeepsdf reconstruct`` needs."""
 
-    sweeps: Path
-    """Sweep data set folder (``pcgen render`` output)."""
-    decoder: Path
-    """Decoder run folder (``decoder.pt``; the MV runs were trained on its latents)."""
-    out: Path
-    """Output folder (layout in the module docstring)."""
+    sweeps: Path | str
+    """Sweep data set folder or ``s3://`` prefix (``pcgen render`` output)."""
+    decoder: Path | str
+    """Decoder run folder or ``s3://`` prefix (``decoder.pt``; the MV runs were trained on its latents)."""
+    out: Path | str
+    """Output folder or ``s3://`` prefix (layout in the module docstring)."""
     models: tuple[ModelSpec, ...] = ()
     """MV-DeepSDF runs, each a method; names must be unique and not a baseline's."""
-    latents: Path | None = None
-    """Per-sweep latents folder (kind ``sweep``); None: fit them into ``OUT/sweep_latents``."""
-    stacked_latents: Path | None = None
-    """Stacked latents folder (kind ``stacked``) for ``deepsdf_stacked``; None: that baseline is skipped."""
+    latents: Path | str | None = None
+    """Per-sweep latents folder or ``s3://`` prefix (kind ``sweep``); None: fit them into ``OUT/sweep_latents``."""
+    stacked_latents: Path | str | None = None
+    """Stacked latents folder or ``s3://`` prefix (kind ``stacked``) for ``deepsdf_stacked``; None: that baseline is skipped."""
     baselines: tuple[str, ...] = BASELINES
     """Baselines to produce (a subset of :data:`BASELINES`)."""
     resolution: int = 128
@@ -143,6 +158,10 @@ class ReconstructConfig:
     """Seed of latent fitting and of nothing else (prediction and meshing are deterministic)."""
 
     def __post_init__(self) -> None:
+        for key in ("sweeps", "decoder", "out", "latents", "stacked_latents"):  # Paths, or URL strings
+            value = getattr(self, key)
+            if value is not None:
+                object.__setattr__(self, key, _location(value))
         names = [m.name for m in self.models]
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
@@ -178,10 +197,10 @@ class MethodOutput:
     """Method name."""
     per_sweep: bool
     """True: one mesh per sweep (scored by the best sweep); False: one mesh per vehicle."""
-    meshes: Path
-    """Folder of meshes + ``meshing.json``."""
-    latents: Path | None
-    """Latents folder the meshes were decoded from."""
+    meshes: Path | str
+    """Folder (or ``s3://`` prefix) of meshes + ``meshing.json``."""
+    latents: Path | str | None
+    """Latents folder (or ``s3://`` prefix) the meshes were decoded from."""
     records: tuple[MeshRecord, ...] = ()
     """One record per meshed latent (file None when no surface was found)."""
 
@@ -200,8 +219,8 @@ class MethodOutput:
 class ReconstructResult:
     """What :func:`reconstruct` did."""
 
-    out: Path
-    """The output folder."""
+    out: Path | str
+    """The output folder (or ``s3://`` prefix)."""
     instances: list[str] = field(default_factory=list)
     """Vehicles reconstructed, in sweep-folder order."""
     methods: list[MethodOutput] = field(default_factory=list)
@@ -214,7 +233,7 @@ class ReconstructResult:
     """Wall time."""
 
 
-def _read(folder: Path, kind: str, decoder_id: str, dim: int) -> LatentTable:
+def _read(folder: Path | str, kind: str, decoder_id: str, dim: int) -> LatentTable:
     try:
         table = read_latents(folder)
     except (ManifestError, OSError) as exc:
@@ -231,16 +250,16 @@ def _read(folder: Path, kind: str, decoder_id: str, dim: int) -> LatentTable:
 
 
 def _run_settings(spec: ModelSpec) -> dict[str, Any]:
-    path = spec.run / "config.json"
-    if not path.is_file():
-        return {}
+    run = open_storage(spec.run)
     try:
-        return json.loads(path.read_text())
+        if not run.is_file("config.json"):
+            return {}
+        return json.loads(run.read_text("config.json"))
     except (OSError, json.JSONDecodeError) as exc:
-        raise ReconstructError(f"{path}: unreadable MV-DeepSDF run config: {exc}") from None
+        raise ReconstructError(f"{run.member('config.json')}: unreadable MV-DeepSDF run config: {exc}") from None
 
 
-def _sets(config: ReconstructConfig, latents: Path, points: int, max_sweeps: int | None) -> list[VehicleSet]:
+def _sets(config: ReconstructConfig, latents: Path | str, points: int, max_sweeps: int | None) -> list[VehicleSet]:
     data = SweepSetDataset(config.sweeps, latents, None, points_per_sweep=points, split=config.split, max_sweeps=max_sweeps)
     items = list(data)
     if config.instances:
@@ -248,7 +267,7 @@ def _sets(config: ReconstructConfig, latents: Path, points: int, max_sweeps: int
     return items
 
 
-def _mesh(config: ReconstructConfig, name: str, latents: Path, meshes: Path, instances: list[str], kind: str,
+def _mesh(config: ReconstructConfig, name: str, latents: Path | str, meshes: Path | str, instances: list[str], kind: str,
           progress: Callable[[str, int, int], None] | None) -> tuple[MeshRecord, ...]:
     if not instances:  # an empty filter would mean "every row"
         return ()
@@ -280,7 +299,8 @@ def reconstruct(
             size; no vehicle to reconstruct.
     """
     t0 = time.perf_counter()
-    out = Path(config.out)
+    store = open_storage(config.out)
+    out = store.location
     device = resolve_device(config.device)
     decoder, decoder_id = load_decoder(config.decoder, device="cpu")
     dim = decoder.config.latent_size
@@ -296,18 +316,18 @@ def reconstruct(
         models.append((spec, model, _run_settings(spec)))
     stacked = None
     if "deepsdf_stacked" in config.baselines and config.stacked_latents is not None:
-        stacked = _read(Path(config.stacked_latents), "stacked", decoder_id, dim)
+        stacked = _read(config.stacked_latents, "stacked", decoder_id, dim)
     elif "deepsdf_stacked" in config.baselines:
         log.warning("no stacked latents given (fit-latents --stacked): the deepsdf_stacked baseline is skipped")
 
     result = ReconstructResult(out=out, decoder_id=decoder_id)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / RECONSTRUCT_FILE).unlink(missing_ok=True)  # written again last
-    sweep_latents = Path(config.latents) if config.latents is not None else out / "sweep_latents"
+    store.make()
+    store.remove(RECONSTRUCT_FILE)  # written again last
+    sweep_latents = config.latents if config.latents is not None else store.member("sweep_latents")
     if config.latents is None:
         log.info("fitting per-sweep latents (%s protocol) into %s", config.fit_protocol, sweep_latents)
         fit = FitJobConfig(
-            sweeps=Path(config.sweeps), decoder=Path(config.decoder), out=sweep_latents,
+            sweeps=config.sweeps, decoder=config.decoder, out=sweep_latents,
             protocol=PROTOCOLS[config.fit_protocol], batch=config.batch, device=config.device, seed=config.seed,
         )
         cb = None if progress is None else (lambda done, total: progress("fit", done, total))
@@ -346,8 +366,7 @@ def reconstruct(
             for a in range(0, len(ordered), config.batch):
                 batch = collate_sets(ordered[a : a + config.batch])
                 preds.append(model(batch.points.to(device), batch.latents.to(device), batch.lengths.to(device)).float().cpu().numpy())
-        folder = out / spec.name
-        lat_dir = folder / "latents"
+        lat_dir, meshes = store.member(f"{spec.name}/latents"), store.member(f"{spec.name}/meshes")
         write_latents(
             lat_dir, [it.instance_id for it in ordered], np.concatenate(preds), decoder_id=decoder_id,
             protocol=f"mvdeepsdf:{spec.name}", kind="predicted",
@@ -357,12 +376,11 @@ def reconstruct(
             sources=[{"instance_id": it.instance_id, "source": "mvdeepsdf", "sweeps": int(len(it.points))} for it in ordered],
             created_by=f"mvdeepsdf {__version__} reconstruct",
         )
-        records = _mesh(config, spec.name, lat_dir, folder / "meshes", [it.instance_id for it in ordered], "predicted", progress)
-        result.methods.append(MethodOutput(spec.name, False, folder / "meshes", lat_dir, records))
+        records = _mesh(config, spec.name, lat_dir, meshes, [it.instance_id for it in ordered], "predicted", progress)
+        result.methods.append(MethodOutput(spec.name, False, meshes, lat_dir, records))
 
     if "mean_latent" in config.baselines:
-        folder = out / "mean_latent"
-        lat_dir = folder / "latents"
+        lat_dir, meshes = store.member("mean_latent/latents"), store.member("mean_latent/meshes")
         write_latents(
             lat_dir, instances, np.stack([it.latents.mean(axis=0) for it in base]), decoder_id=decoder_id,
             protocol="mean_latent", kind="predicted", sweep_index=[None] * len(base),
@@ -370,15 +388,15 @@ def reconstruct(
             sources=[{"instance_id": it.instance_id, "source": "mean_latent", "sweeps": int(len(it.latents))} for it in base],
             created_by=f"mvdeepsdf {__version__} reconstruct",
         )
-        records = _mesh(config, "mean_latent", lat_dir, folder / "meshes", instances, "predicted", progress)
-        result.methods.append(MethodOutput("mean_latent", False, folder / "meshes", lat_dir, records))
+        records = _mesh(config, "mean_latent", lat_dir, meshes, instances, "predicted", progress)
+        result.methods.append(MethodOutput("mean_latent", False, meshes, lat_dir, records))
 
     if "deepsdf_best_single" in config.baselines:
         have = set(table.instance_ids)
         chosen = [i for i in instances if i in have]
-        folder = out / "deepsdf_best_single"
-        records = _mesh(config, "deepsdf_best_single", sweep_latents, folder / "meshes", chosen, "sweep", progress)
-        result.methods.append(MethodOutput("deepsdf_best_single", True, folder / "meshes", sweep_latents, records))
+        meshes = store.member("deepsdf_best_single/meshes")
+        records = _mesh(config, "deepsdf_best_single", sweep_latents, meshes, chosen, "sweep", progress)
+        result.methods.append(MethodOutput("deepsdf_best_single", True, meshes, sweep_latents, records))
 
     if stacked is not None:
         have = set(stacked.instance_ids)
@@ -387,12 +405,12 @@ def reconstruct(
         if lacking:
             log.warning("%s: no stacked latent for %d of %d vehicles", config.stacked_latents, lacking, len(instances))
         if chosen:
-            folder = out / "deepsdf_stacked"
-            records = _mesh(config, "deepsdf_stacked", Path(config.stacked_latents), folder / "meshes", chosen, "stacked", progress)
-            result.methods.append(MethodOutput("deepsdf_stacked", False, folder / "meshes", Path(config.stacked_latents), records))
+            meshes = store.member("deepsdf_stacked/meshes")
+            records = _mesh(config, "deepsdf_stacked", config.stacked_latents, meshes, chosen, "stacked", progress)
+            result.methods.append(MethodOutput("deepsdf_stacked", False, meshes, config.stacked_latents, records))
 
     result.seconds = time.perf_counter() - t0
-    atomic_json(out / RECONSTRUCT_FILE, {
+    atomic_json(store.member(RECONSTRUCT_FILE), {
         "created_by": f"mvdeepsdf {__version__} reconstruct",
         "config": config.to_dict(),
         "decoder_id": decoder_id,
@@ -407,23 +425,24 @@ def reconstruct(
     return result
 
 
-def read_reconstruction(folder: str | Path) -> list[tuple[str, Path]]:
-    """``(method name, meshes folder)`` of every method in a :func:`reconstruct` output folder.
+def read_reconstruction(folder: Location) -> list[tuple[str, Path | str]]:
+    """``(method name, meshes folder)`` of every method in a :func:`reconstruct` output folder (or
+    ``s3://`` prefix); a meshes folder is a Path, or an ``s3://`` URL.
 
     Raises:
         ReconstructError: no complete ``reconstruct.json`` there.
     """
-    path = Path(folder) / RECONSTRUCT_FILE
-    if not path.is_file():
-        raise ReconstructError(f"{path}: not a finished reconstruction (written by `mvdeepsdf reconstruct`)")
+    root = open_storage(folder)
+    path = root.member(RECONSTRUCT_FILE)
     try:
-        data = json.loads(path.read_text())
-        methods = [(m["name"], Path(m["meshes"])) for m in data["methods"]]
+        if not root.is_file(RECONSTRUCT_FILE):
+            raise ReconstructError(f"{path}: not a finished reconstruction (written by `mvdeepsdf reconstruct`)")
+        data = json.loads(root.read_text(RECONSTRUCT_FILE))
+        methods = [(m["name"], _location(m["meshes"])) for m in data["methods"]]
+        # Meshes live in FOLDER/<method>/meshes; prefer that, so a moved or relative folder still works.
+        return [(name, root.member(f"{name}/meshes") if root.is_dir(f"{name}/meshes") else meshes) for name, meshes in methods]
     except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
         raise ReconstructError(f"{path}: unreadable reconstruction record: {exc}") from None
-    # Meshes live in FOLDER/<method>/meshes; prefer that, so a moved or relative folder still works.
-    root = Path(folder)
-    return [(name, root / name / "meshes" if (root / name / "meshes").is_dir() else meshes) for name, meshes in methods]
 
 
 def model_specs(models: Sequence[str]) -> tuple[ModelSpec, ...]:

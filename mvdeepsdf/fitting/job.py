@@ -19,7 +19,9 @@ batch (the same batches as ``local``) to a Ray task (:mod:`mvdeepsdf.fitting.tas
 its samples and fits on one CPU thread, while this process writes the shards in order, so the
 output is the local output (the same bits with ``--threads 1`` locally). A batch whose task fails
 on every attempt is recorded in ``failures`` (one record per latent) and the others are written.
-The sweep folder and the output may be ``s3://`` prefixes (:mod:`data_manifests.storage`).
+The sweep folder, the decoder run folder, the starting latents and the output may be ``s3://``
+prefixes (:mod:`data_manifests.storage`); Ray tasks get the decoder's weights from this process
+(:class:`~mvdeepsdf.fitting.tasks.FitContext`), so they never read the run folder themselves.
 """
 
 from __future__ import annotations
@@ -77,8 +79,8 @@ class FitJobConfig:
 
     sweeps: Location
     """Sweep data set folder (``pcgen render`` output), or an ``s3://`` prefix."""
-    decoder: Path
-    """Decoder run folder (holds ``decoder.pt``)."""
+    decoder: Location
+    """Decoder run folder (holds ``decoder.pt``), or an ``s3://`` prefix."""
     out: Location
     """Output folder for ``latents-*.parquet`` and ``manifest.json``, or an ``s3://`` prefix."""
     protocol: FitProtocol = PROTOCOLS["fast"]
@@ -93,9 +95,9 @@ class FitJobConfig:
     """``auto``, ``cpu`` or ``cuda[:i]``."""
     seed: int = 0
     """Global seed; each latent's randomness depends on it and its (instance, sweep) only."""
-    init_latents: Path | None = None
-    """Latents folder of the decoder's training codes (starts of ``mean``/``candidates`` inits);
-    None: ``<decoder>/latents`` if it exists, else start at zero."""
+    init_latents: Location | None = None
+    """Latents folder (or ``s3://`` prefix) of the decoder's training codes (starts of
+    ``mean``/``candidates`` inits); None: ``<decoder>/latents`` if it exists, else start at zero."""
     max_rows: int = 4096
     """Roll over to a new shard after this many latents (between vehicles)."""
     overwrite: bool = False
@@ -160,8 +162,8 @@ class TrainingLatents:
     """sha256 of the latent bytes (part of the job config)."""
 
 
-def load_training_latents(path: Path, latent_size: int, decoder_id: str) -> TrainingLatents:
-    """Read the training codes of a latents folder and check them against the decoder.
+def load_training_latents(path: Location, latent_size: int, decoder_id: str) -> TrainingLatents:
+    """Read the training codes of a latents folder (or ``s3://`` prefix) and check them against the decoder.
 
     Raises:
         LatentsError: a missing or unreadable folder, no ``ground_truth`` rows, a latent size
@@ -247,16 +249,17 @@ def run_fit_job(config: FitJobConfig, on_progress: Callable[[int, int], None] | 
     protocol = config.protocol
 
     train: TrainingLatents | None = None
+    init = None if config.init_latents is None else open_storage(config.init_latents).location
     if protocol.init != "normal":
-        path = config.init_latents
-        if path is None and (config.decoder / DEFAULT_INIT_FOLDER / MANIFEST_NAME).is_file():
-            path = config.decoder / DEFAULT_INIT_FOLDER
-        if path is not None:
-            train = load_training_latents(Path(path), dim, decoder_id)
+        run = open_storage(config.decoder)
+        if init is None and run.is_file(f"{DEFAULT_INIT_FOLDER}/{MANIFEST_NAME}"):
+            init = run.member(DEFAULT_INIT_FOLDER)
+        if init is not None:
+            train = load_training_latents(init, dim, decoder_id)
         else:
             log.warning("no training latents (pass --init-latents); %s init starts at zero", protocol.init)
-    elif config.init_latents is not None:
-        train = load_training_latents(Path(config.init_latents), dim, decoder_id)  # checked, unused
+    elif init is not None:
+        train = load_training_latents(init, dim, decoder_id)  # checked, unused
 
     reader = SweepReader(config.sweeps)
     scan = reader.scan()  # NaN points and duplicates fail here, before anything is written
