@@ -102,6 +102,7 @@ def fit_latents_cmd(
     init_latents: Annotated[str | None, typer.Option(help="Latents folder or s3:// prefix of the decoder's training codes (default: DECODER/latents when present).")] = None,
     no_free_space: Annotated[bool, typer.Option("--no-free-space", help="No free-space samples on the sensor-to-hit segments (the paper's samples only).")] = False,
     max_rows: Annotated[int, typer.Option(help="Roll over to a new shard after this many latents.")] = 4096,
+    split: Annotated[list[str] | None, typer.Option(help="Fit only the vehicles of this split (repeatable; default: every vehicle).")] = None,
     threads: Annotated[int, typer.Option(help="torch CPU threads (0: torch's default); 1 is often fastest on a busy machine.")] = 0,
     executor: Annotated[str, typer.Option("--executor", help="Where batches are fitted: local (this process) or ray (CPU tasks on a Ray cluster).")] = "local",
     ray_address: Annotated[str | None, typer.Option("--ray-address", help="Address of a running Ray cluster (auto, HOST:6379, ray://HOST:10001); default: start Ray here with --workers CPUs.")] = None,
@@ -137,7 +138,7 @@ def fit_latents_cmd(
         config = FitJobConfig(
             sweeps=sweeps, decoder=decoder, out=out, protocol=PROTOCOLS[protocol], samples=samples,
             stacked=stacked, batch=batch, device=device, seed=seed,
-            init_latents=init_latents, max_rows=max_rows, overwrite=overwrite,
+            init_latents=init_latents, max_rows=max_rows, splits=tuple(split or ()), overwrite=overwrite,
             executor=run_on,
         )
     except (ValueError, ExecutorError) as exc:

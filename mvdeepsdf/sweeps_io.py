@@ -91,6 +91,8 @@ class SweepScan:
     """``(instance_id, sweep_index)`` of every empty sweep."""
     sweeps_per_instance: dict[str, int]
     """Non-empty sweeps of each instance."""
+    split_of: dict[str, str] = field(default_factory=dict)
+    """The split of each instance (that of its first row)."""
 
 
 class SweepReader:
@@ -201,8 +203,9 @@ class SweepReader:
         sweeps = points = 0
         empty: list[tuple[str, int]] = []
         per: dict[str, int] = {}
+        split_of: dict[str, str] = {}
         for path in self.shards:
-            for iid, si, pts, _, _, _ in self._rows(path):
+            for iid, si, pts, _, split, _ in self._rows(path):
                 if (iid, si) in seen:
                     raise SweepDataError(f"{path}: instance {iid!r} sweep {si} appears twice")
                 seen.add((iid, si))
@@ -211,13 +214,15 @@ class SweepReader:
                         raise SweepDataError(f"{path}: the sweeps of instance {iid!r} are not contiguous")
                     instances.append(iid)
                     per[iid] = 0
+                    split_of[iid] = split
                 if len(pts) == 0:
                     empty.append((iid, si))
                 else:
                     per[iid] += 1
                     sweeps += 1
                     points += len(pts)
-        return SweepScan(instances=instances, sweeps=sweeps, points=points, empty=empty, sweeps_per_instance=per)
+        return SweepScan(instances=instances, sweeps=sweeps, points=points, empty=empty, sweeps_per_instance=per,
+                         split_of=split_of)
 
     def vehicles(self, skip: set[str] | frozenset[str] = frozenset()) -> Iterator[Vehicle]:
         """Stream vehicles (all their sweeps, in shard order), one shard in memory at a time.

@@ -12,7 +12,7 @@ Folders::
     DIR/meshes/<id>.ply           ground-truth normalised meshes of the test vehicles
     DIR/sdf/                      SDF samples of the training vehicles (``pcgen sdf``)
     DIR/decoder/                  DeepSDF decoder run; decoder/latents = ground-truth latents
-    DIR/latents/sweep, stacked, vdc_sweep/   per-sweep latents (all vehicles) and stacked latents
+    DIR/latents/sweep, stacked, vdc_sweep/   per-sweep latents (all vehicles) and stacked latents (test vehicles)
     DIR/mv/<method>/              MV-DeepSDF runs: mvdeepsdf, mvdeepsdf_vdc, mvdeepsdf_<ablation>
     DIR/reconstruct/, DIR/evaluate/, DIR/report/
     DIR/studies/                  the sweeps-per-vehicle and points-per-sweep studies (:mod:`pipelines.studies`)
@@ -324,27 +324,31 @@ def _protocol(ctx: RunContext):
     return p
 
 
-def _latent_jobs(ctx: RunContext) -> dict[str, tuple[str, bool]]:
-    """Latents folder -> (sweep folder, stacked)."""
-    jobs = {"sweep": ("waymo", False), "stacked": ("waymo", True)}
+def _latent_jobs(ctx: RunContext) -> dict[str, tuple[str, bool, tuple[str, ...]]]:
+    """Latents folder -> (sweep folder, stacked, splits fitted (empty: all)).
+
+    Per-sweep latents are fitted for every vehicle (training inputs of MV-DeepSDF, test inputs of
+    every method); stacked latents only for the test vehicles (the DeepSDF+MS baseline)."""
+    jobs = {"sweep": ("waymo", False, ()), "stacked": ("waymo", True, ("test",))}
     if ctx.config.vdc:
-        jobs["vdc_sweep"] = ("vdc", False)
+        jobs["vdc_sweep"] = ("vdc", False, ())
     return jobs
 
 
 def _latents_config(ctx: RunContext) -> dict[str, Any]:
-    return {"protocol": _protocol(ctx).to_dict(), "jobs": {k: list(v) for k, v in _latent_jobs(ctx).items()}}
+    jobs = {k: [sweeps, stacked, list(splits)] for k, (sweeps, stacked, splits) in _latent_jobs(ctx).items()}
+    return {"protocol": _protocol(ctx).to_dict(), "jobs": jobs}
 
 
 def _latents_run(ctx: RunContext) -> dict[str, Any]:
     from mvdeepsdf.fitting import FitJobConfig, run_fit_job
 
     out = {}
-    for name, (sweeps, stacked) in _latent_jobs(ctx).items():
+    for name, (sweeps, stacked, splits) in _latent_jobs(ctx).items():
         config = FitJobConfig(
             sweeps=ctx.path("sweeps", sweeps), decoder=ctx.path("decoder"), out=ctx.path("latents", name),
             protocol=_protocol(ctx), stacked=stacked, batch=ctx.config.fit_batch, device=ctx.config.device,
-            seed=ctx.config.seed,
+            seed=ctx.config.seed, splits=splits,
         )
         s = run_fit_job(config, on_progress=count_logger(f"latents {name}"))
         out[name] = {"latents": s.latents, "vehicles": s.instances, "skipped_sweeps": len(s.failures)}

@@ -93,12 +93,15 @@ def _origin(azimuth_deg: float, r: float = 4.0, z: float = 0.8) -> np.ndarray:
 
 
 def write_sweep_folder(
-    out: Path, shape_names, *, sweeps: int = 2, points: int = 150, empty=(), nan=None, seed: int = 0, max_rows: int = 2
+    out: Path, shape_names, *, sweeps: int = 2, points: int = 150, empty=(), nan=None, seed: int = 0, max_rows: int = 2,
+    split_of: dict[str, str] | None = None,
 ) -> Path:
     """A complete ``sweeps`` folder: every column filled validly, points seen from each sensor.
 
-    ``empty`` lists ``(instance, sweep)`` to write without points; ``nan`` one to poison.
+    ``empty`` lists ``(instance, sweep)`` to write without points; ``nan`` one to poison;
+    ``split_of`` the split of some shapes (default ``test``).
     """
+    split_of = split_of or {}
     rng = np.random.default_rng(seed)
     manifest = Manifest.for_kind(SWEEPS, created_by="tests.test_fit_latents", config={"seed": seed, "shapes": list(shape_names)})
     with ShardWriter(out, SWEEPS, max_rows=max_rows, on_close=manifest.shards.append) as writer:
@@ -118,12 +121,13 @@ def write_sweep_folder(
                     "azimuth_phase_deg": 0.0, "num_points": m, "points": pts.tolist(),
                     "ring": [0] * m, "column": list(range(m)),
                     "return_range": np.linalg.norm(pts - origin, axis=1).astype(np.float32).tolist(),
-                    "incidence_deg": [10.0] * m, "intensity": [0.5] * m, "split": "test", "source": f"analytic:{name}",
+                    "incidence_deg": [10.0] * m, "intensity": [0.5] * m, "split": split_of.get(name, "test"),
+                    "source": f"analytic:{name}",
                     "mesh_sha256": hashlib.sha256(name.encode()).hexdigest(), "metres_per_unit": 2.25, "seed": seed,
                     "is_real": False, "frame_id": None, "track_id": None,
                 })
             writer.write(rows)
-            manifest.sources.append({"instance_id": name, "source": f"analytic:{name}", "split": "test"})
+            manifest.sources.append({"instance_id": name, "source": f"analytic:{name}", "split": split_of.get(name, "test")})
     manifest.status = "complete"
     manifest.write(out)
     return out
@@ -413,6 +417,22 @@ def test_cli_round_trip_resume_and_stacked(tmp_path, tiny_run, tiny):
 
     r = CliRunner().invoke(app, args + ["--protocol", "paper"])
     assert r.exit_code == 2 and "different job" in r.output
+
+
+def test_split_filter_fits_only_those_vehicles(tmp_path, tiny_run):
+    sweeps = write_sweep_folder(tmp_path / "sweeps", [SPHERE, BOX, CAPSULE], sweeps=2, split_of={BOX: "train"})
+    common = ["fit-latents", "--sweeps", str(sweeps), "--decoder", str(tiny_run), "--device", "cpu", "--stacked"]
+    r = CliRunner().invoke(app, common + ["--out", str(tmp_path / "all")])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, common + ["--out", str(tmp_path / "test"), "--split", "test"])
+    assert r.exit_code == 0, r.output
+    every, test = _rows(tmp_path / "all"), _rows(tmp_path / "test")
+    assert [r["instance_id"] for r in test] == [SPHERE, CAPSULE]
+    # Each latent depends on its vehicle and the seed only: the same bits as in the job over every vehicle.
+    assert [r["latent"] for r in test] == [r["latent"] for r in every if r["instance_id"] != BOX]
+    m_all, m_test = Manifest.load(tmp_path / "all"), Manifest.load(tmp_path / "test")
+    assert "splits" not in m_all.config and m_test.config["splits"] == ["test"]
+    assert m_all.config_hash != m_test.config_hash and [s["instance_id"] for s in m_test.sources] == [SPHERE, CAPSULE]
 
 
 def test_job_errors_write_nothing(tmp_path, tiny_run):

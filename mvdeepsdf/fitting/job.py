@@ -100,6 +100,8 @@ class FitJobConfig:
     ``mean``/``candidates`` inits); None: ``<decoder>/latents`` if it exists, else start at zero."""
     max_rows: int = 4096
     """Roll over to a new shard after this many latents (between vehicles)."""
+    splits: tuple[str, ...] = ()
+    """Fit only the vehicles whose ``split`` is one of these (empty: every vehicle)."""
     overwrite: bool = False
     """Delete the output folder first."""
     executor: ExecutorConfig = ExecutorConfig()
@@ -110,6 +112,8 @@ class FitJobConfig:
             raise ValueError(f"batch must be >= 1, got {self.batch}")
         if self.max_rows < 1:
             raise ValueError(f"max_rows must be >= 1, got {self.max_rows}")
+        if isinstance(self.splits, str):
+            raise ValueError(f"splits must be a tuple of split names, not the string {self.splits!r}")
         if self.executor.kind == "local" and self.executor.workers > 1:
             raise ValueError("the local executor fits in this process: --workers needs --executor ray (use --threads for more torch threads)")
 
@@ -276,6 +280,8 @@ def run_fit_job(config: FitJobConfig, on_progress: Callable[[int, int], None] | 
         "init_latents": None if train is None else {"rows": int(len(train.latents)), "sha256": train.digest},
         "max_rows": int(config.max_rows),
     }
+    if config.splits:  # only when set, so the hashes of jobs over every vehicle are those of before
+        job_config["splits"] = sorted(set(config.splits))
     chash = config_hash(job_config)
     store = open_storage(config.out)
     out = store.location
@@ -325,7 +331,10 @@ def run_fit_job(config: FitJobConfig, on_progress: Callable[[int, int], None] | 
         manifest.write(manifest_path)
 
     done_ids = {k for s in kept for k in s.keys}
-    counts = scan.sweeps_per_instance
+    skip = set(done_ids)
+    if config.splits:
+        skip |= {iid for iid, split in scan.split_of.items() if split not in config.splits}
+    counts = {iid: c for iid, c in scan.sweeps_per_instance.items() if not config.splits or scan.split_of[iid] in config.splits}
     total = sum(counts.values()) if not config.stacked else sum(1 for c in counts.values() if c)
     done = summary.resumed_latents
     fitted_losses: list[float] = []
@@ -342,7 +351,7 @@ def run_fit_job(config: FitJobConfig, on_progress: Callable[[int, int], None] | 
     def batches():
         """Batches of ``config.batch`` consecutive latents in stream order (the last may be smaller)."""
         queue: list[_Job] = []
-        for vehicle in reader.vehicles(skip=done_ids):
+        for vehicle in reader.vehicles(skip=skip):
             jobs, fails = _jobs(vehicle, config)
             for f in fails:
                 log.warning("%s: %s", f["instance_id"], f["reason"])
