@@ -122,16 +122,16 @@ def main() -> None:
     torch.set_num_threads(1)
 
     def render(name: str, executor: ExecutorConfig) -> dict:
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         s = render_dataset(items, render_cfg, runs / f"render-{name}", executor=executor)
-        seconds = time.perf_counter() - t
-        return {"job": "render", "executor": name, "units": s.instances, "seconds": seconds, "out": runs / f"render-{name}"}
+        return {"job": "render", "executor": name, "units": s.instances, "seconds": time.perf_counter() - t,
+                "driver_cpu": time.process_time() - cpu, "out": runs / f"render-{name}"}
 
     def fit(name: str, executor: ExecutorConfig) -> dict:
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         s = run_fit_job(FitJobConfig(out=runs / f"fit-{name}", executor=executor, **fit_common))
-        seconds = time.perf_counter() - t
-        return {"job": "fit-latents", "executor": name, "units": s.fitted, "seconds": seconds, "out": runs / f"fit-{name}"}
+        return {"job": "fit-latents", "executor": name, "units": s.fitted, "seconds": time.perf_counter() - t,
+                "driver_cpu": time.process_time() - cpu, "out": runs / f"fit-{name}"}
 
     import ray
 
@@ -166,7 +166,8 @@ def main() -> None:
           f"{len(fit_items)} vehicles, fast protocol, batch 16, tiny decoder ({decoder})")
     print(f"Ray (not counted below): start-up 1 CPU {startup[1]:.1f} s, 2 CPUs {startup[2]:.1f} s; "
           f"warm-up 1 CPU {warm[1]:.1f} s, 2 CPUs {warm[2]:.1f} s\n")
-    header = ("job", "executor", "units", "seconds", "units / s", "vs local", "same bytes as local")
+    header = ("job", "executor", "units", "seconds", "units / s", "vs local", "this process's CPU ms / unit",
+              "same bytes as local")
     print("| " + " | ".join(header) + " |")
     print("|" + "|".join(" --- " for _ in header) + "|")
     base = {r["job"]: r for r in rows if r["executor"] == "local"}
@@ -176,9 +177,11 @@ def main() -> None:
         same = shard_digests(r["out"]) == shard_digests(b["out"])
         print("| " + " | ".join([
             r["job"], r["executor"], str(r["units"]), f"{r['seconds']:.1f}", f"{rate:.2f}", f"{rate / base_rate:.2f}x",
-            "yes" if same else "NO",
+            f"{1000 * r['driver_cpu'] / max(r['units'], 1):.1f}", "yes" if same else "NO",
         ]) + " |")
-    print("\nunits: vehicles (render) or latents (fit-latents).")
+    print("\nunits: vehicles (render) or latents (fit-latents). This process's CPU time (all its threads) is the whole"
+          "\nwork for 'local' and, for Ray and the local processes, the driver's share: collecting results, writing"
+          "\nshards and manifests - the part that does not scale with workers.")
 
 
 if __name__ == "__main__":
