@@ -23,7 +23,6 @@ Run: ``python benchmarks/bench_ray.py [--vehicles 16] [--fit-vehicles 8]`` (Ray 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import os
 import platform
@@ -105,7 +104,7 @@ def main() -> None:
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
-        import ray  # noqa: F401 - before any work
+        import ray  # before any work: skip cleanly without it
     except ImportError:
         print(f"bench_ray: skipped, Ray is not installed ({RAY_INSTALL})")
         return
@@ -132,8 +131,6 @@ def main() -> None:
         s = run_fit_job(FitJobConfig(out=runs / f"fit-{name}", executor=executor, **fit_common))
         return {"job": "fit-latents", "executor": name, "units": s.fitted, "seconds": time.perf_counter() - t,
                 "driver_cpu": time.process_time() - cpu, "out": runs / f"fit-{name}"}
-
-    import ray
 
     def warm_up(cpus: int) -> float:
         """A small render and fit on Ray (every worker imports pcgen and torch); returns its seconds."""

@@ -120,3 +120,13 @@ def s3():
         pafs.S3FileSystem(endpoint_override=endpoint, region="us-east-1", allow_bucket_creation=True).create_dir(BUCKET)
         yield f"s3://{BUCKET}"
     server.stop()
+
+
+def upload(folder, url: str) -> str:
+    """Copy every file under the local ``folder`` (any depth) to the same names under ``url``; returns ``url``."""
+    from data_manifests.storage import open_storage
+
+    local, remote = open_storage(folder), open_storage(url)
+    for rel in local.list_tree():
+        remote.write_atomic(rel, local.read_bytes(rel))
+    return url

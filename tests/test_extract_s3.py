@@ -23,6 +23,7 @@ import pytest
 from typer.testing import CliRunner
 
 import extract_scenes as scenes
+from conftest import upload
 from data_manifests import Manifest, open_storage, validate_dataset
 from pcgen.cli import app as pcgen_app
 from pcgen.extract import ExtractConfig, ExtractError, LayoutError, extract_dataset, plan_extraction, read_point_cloud
@@ -31,14 +32,6 @@ KITTI = Path(os.environ.get("PCGEN_KITTI_TEST_DATA", Path(__file__).resolve().pa
 KITTI_OBJECT = KITTI / "object"
 HAVE_RAY = importlib.util.find_spec("ray") is not None
 runner = CliRunner()
-
-
-def _upload(folder: Path, url: str) -> str:
-    """Copy every file under ``folder`` to the prefix ``url``; returns ``url``."""
-    local, remote = open_storage(folder), open_storage(url)
-    for rel in local.list_tree():
-        remote.write_atomic(rel, local.read_bytes(rel))
-    return url
 
 
 def _extract(root, out, *args: str) -> str:
@@ -94,7 +87,7 @@ def assert_same_extraction(remote_out, local_out, remote_root: str, local_root: 
 def test_kitti_tracking_from_s3_matches_local_and_resumes(s3, tmp_path):
     scene = scenes.write_kitti_tracking(tmp_path / "log" / "training")
     local_root = scene.root.parent  # ROOT, not ROOT/training
-    url = _upload(local_root, f"{s3}/inputs/kitti-tracking")
+    url = upload(local_root, f"{s3}/inputs/kitti-tracking")
     args = ["--format", "kitti-tracking", "--max-rows", "4"]  # one vehicle (4 sweeps) per shard
     _extract(local_root, tmp_path / "local", *args)
 
@@ -140,7 +133,7 @@ def test_tracks_from_s3_with_every_cloud_type_matches_local(s3, tmp_path):
     _csv_to_parquet(parquet_root, "poses")
     args = ["--format", "tracks", "--min-frames", "1"]
     for name, local_root in [("csv", scene.root), ("parquet", parquet_root)]:
-        url = _upload(local_root, f"{s3}/inputs/tracks-{name}")
+        url = upload(local_root, f"{s3}/inputs/tracks-{name}")
         _extract(local_root, tmp_path / f"local-{name}", *args)
         _extract(url, tmp_path / f"remote-{name}", *args)  # S3 in, local out
         assert_same_extraction(tmp_path / f"remote-{name}", tmp_path / f"local-{name}", url, local_root)
@@ -156,7 +149,7 @@ def test_tracks_from_s3_with_every_cloud_type_matches_local(s3, tmp_path):
 def test_kitti_object_from_s3_matches_local(s3, tmp_path):
     local_root = tmp_path / "object"
     shutil.copytree(KITTI_OBJECT / "training", local_root / "training")
-    url = _upload(local_root, f"{s3}/inputs/kitti-object")
+    url = upload(local_root, f"{s3}/inputs/kitti-object")
     _extract(local_root, tmp_path / "local", "--format", "kitti-object")
     out = f"{s3}/runs/from-s3-object"
     _extract(url, out, "--format", "kitti-object")  # S3 in, S3 out
@@ -182,7 +175,7 @@ def ray_runtime(s3):
 def test_extract_from_s3_on_ray_gives_the_local_executor_bytes(s3, ray_runtime, tmp_path):
     """Ray tasks read their scans from S3 themselves (the items carry URLs, not bytes)."""
     scene = scenes.write_tracks(tmp_path / "log", suffixes=(".bin", ".pcd"))
-    url = _upload(scene.root, f"{s3}/inputs/tracks-ray")
+    url = upload(scene.root, f"{s3}/inputs/tracks-ray")
     args = ["--format", "tracks", "--min-frames", "1"]
     _extract(url, tmp_path / "local", *args)
     _extract(url, tmp_path / "ray", *args, "--executor", "ray")
@@ -201,11 +194,11 @@ def test_missing_s3_inputs_are_named_by_url(s3, tmp_path):
     scene = scenes.write_kitti_tracking(tmp_path / "log", frames=3)
     no_scans = tmp_path / "no-scans"
     shutil.copytree(scene.root, no_scans, ignore=shutil.ignore_patterns("velodyne"))
-    url = _upload(no_scans, f"{s3}/inputs/no-velodyne")
+    url = upload(no_scans, f"{s3}/inputs/no-velodyne")
     with pytest.raises(LayoutError, match=f"^{url}/velodyne: no such folder"):
         plan_extraction(url, ExtractConfig(format="kitti-tracking"))
 
-    store = open_storage(_upload(scene.root, f"{s3}/inputs/one-scan-missing"))
+    store = open_storage(upload(scene.root, f"{s3}/inputs/one-scan-missing"))
     store.remove("velodyne/0000/000001.bin")
     with pytest.raises(ExtractError, match=f"^{store.member('velodyne/0000/000001.bin')}: point cloud file not found$"):
         read_point_cloud(store.member("velodyne/0000/000001.bin"))

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +19,7 @@ from typer.testing import CliRunner
 torch = pytest.importorskip("torch")
 
 import mvdeepsdf.mesh_job as mesh_job  # noqa: E402
+from conftest import upload  # noqa: E402
 from data_manifests import Manifest, open_storage  # noqa: E402
 from data_manifests.storage import read_bytes  # noqa: E402
 from mvdeepsdf.cli import app  # noqa: E402
@@ -34,14 +34,6 @@ from test_s3_storage import _shards  # noqa: E402
 runner = CliRunner()
 SHAPES2 = NAMES[:2]
 MESH_ARGS = ["mesh", "--resolution", "24", "--device", "cpu"]
-
-
-def _upload(local: Path, url: str) -> None:
-    """Copy every file under ``local`` to the same names under ``url``."""
-    store = open_storage(url)
-    for p in sorted(local.rglob("*")):
-        if p.is_file():
-            store.write_atomic(p.relative_to(local).as_posix(), p.read_bytes())
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +65,7 @@ def inputs(s3, tmp_path_factory):
     for name in SHAPES2:
         write_mesh(root / "gt" / f"{name}.ply", sphere.vertices, sphere.faces)
     url = f"{s3}/mv-inputs"
-    _upload(root, url)
+    upload(root, url)
     return root, url
 
 

@@ -11,7 +11,6 @@ import csv
 import dataclasses
 import io
 import shutil
-from pathlib import Path
 
 import pytest
 
@@ -19,6 +18,7 @@ torch = pytest.importorskip("torch")
 
 from typer.testing import CliRunner  # noqa: E402
 
+from conftest import upload  # noqa: E402
 from data_manifests import open_storage  # noqa: E402
 from mvdeepsdf.cli import app  # noqa: E402
 from mvdeepsdf.decoder import DECODER_PRESETS  # noqa: E402
@@ -39,15 +39,6 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
-
-
-def upload(local: Path, url: str) -> str:
-    """Copy a local folder (every file, at any depth) to an S3 prefix; returns the URL."""
-    store = open_storage(url)
-    for p in sorted(local.rglob("*")):
-        if p.is_file():
-            store.write_atomic(p.relative_to(local).as_posix(), p.read_bytes())
-    return url
 
 
 def _rows(store, name: str = "metrics.csv") -> list[dict[str, str]]:
