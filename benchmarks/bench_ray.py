@@ -4,7 +4,8 @@ For the same work it runs, in one process:
 
 - ``pcgen render`` of ``procedural:N`` (Waymo, 6 sweeps; the procedural mesh is built inside each
   task, as in a real run) with the local executor in this process, with 2 local worker processes,
-  and on a Ray runtime of 1 and of 2 CPUs;
+  and on a Ray runtime of 1 and of 2 CPUs; and in this process and on Ray with tasks that write
+  their own shards of 8 vehicles (``shard_instances``), compared with each other;
 - ``mvdeepsdf fit-latents`` (``fast`` protocol, batches of 16) of those sweeps with the local
   executor (this process, one torch thread) and on Ray with 1 and 2 CPUs (one torch thread per task).
 
@@ -40,6 +41,9 @@ from pcgen.lidar import load_preset
 from pcgen.meshes import resolve_meshes
 from pcgen.poses import PoseConfig
 from pcgen.render import RenderConfig
+
+SHARD_INSTANCES = 8
+"""Vehicles per task in the runs whose tasks write their own shards (``--shard-instances``)."""
 
 log = logging.getLogger("bench_ray")
 
@@ -120,11 +124,13 @@ def main() -> None:
     fit_common = dict(sweeps=runs / "fit-sweeps", decoder=decoder, protocol=PROTOCOLS["fast"], batch=16, device="cpu")
     torch.set_num_threads(1)
 
-    def render(name: str, executor: ExecutorConfig) -> dict:
+    def render(name: str, executor: ExecutorConfig, shard_instances: int | None = None) -> dict:
+        out = runs / f"render-{name}-{shard_instances or 'rows'}"
         t, cpu = time.perf_counter(), time.process_time()
-        s = render_dataset(items, render_cfg, runs / f"render-{name}", executor=executor)
-        return {"job": "render", "executor": name, "units": s.instances, "seconds": time.perf_counter() - t,
-                "driver_cpu": time.process_time() - cpu, "out": runs / f"render-{name}"}
+        s = render_dataset(items, render_cfg, out, executor=executor, shard_instances=shard_instances)
+        job = "render" if shard_instances is None else f"render, tasks write shards of {shard_instances}"
+        return {"job": job, "executor": name, "units": s.instances, "seconds": time.perf_counter() - t,
+                "driver_cpu": time.process_time() - cpu, "out": out}
 
     def fit(name: str, executor: ExecutorConfig) -> dict:
         t, cpu = time.perf_counter(), time.process_time()
@@ -145,12 +151,14 @@ def main() -> None:
     capacity = parallel_capacity()
     rows.append(render("local", ExecutorConfig()))
     rows.append(render("local, 2 processes", ExecutorConfig(workers=2)))
+    rows.append(render("local", ExecutorConfig(), shard_instances=SHARD_INSTANCES))
     rows.append(fit("local", ExecutorConfig()))
     for cpus in (1, 2):
         startup[cpus] = start_ray(cpus)
         try:
             warm[cpus] = warm_up(cpus)
             rows.append(render(f"ray, {cpus} worker(s)", ExecutorConfig("ray")))
+            rows.append(render(f"ray, {cpus} worker(s)", ExecutorConfig("ray"), shard_instances=SHARD_INSTANCES))
             rows.append(fit(f"ray, {cpus} worker(s)", ExecutorConfig("ray")))
         finally:
             ray.shutdown()
@@ -168,7 +176,7 @@ def main() -> None:
     print("| " + " | ".join(header) + " |")
     print("|" + "|".join(" --- " for _ in header) + "|")
     base = {r["job"]: r for r in rows if r["executor"] == "local"}
-    for r in sorted(rows, key=lambda r: r["job"] != "render"):
+    for r in sorted(rows, key=lambda r: (not r["job"].startswith("render"), r["job"])):
         b = base[r["job"]]
         rate, base_rate = r["units"] / r["seconds"], b["units"] / b["seconds"]
         same = shard_digests(r["out"]) == shard_digests(b["out"])

@@ -95,6 +95,7 @@ def _run_with_progress(label: str, total: int, run):
 ExecutorOpt = Annotated[str, typer.Option("--executor", help="Where instances are processed: local (this machine) or ray (a Ray cluster).")]
 RayAddressOpt = Annotated[Optional[str], typer.Option("--ray-address", help="Address of a running Ray cluster (auto, HOST:6379, ray://HOST:10001); default: start Ray here with --workers CPUs.")]
 WorkersOpt = Annotated[int, typer.Option(help="Worker processes (--executor ray without --ray-address: CPUs of the Ray runtime started here).")]
+ShardInstancesOpt = Annotated[Optional[int], typer.Option("--shard-instances", help="Each task processes this many consecutive instances and writes their shard itself (workers must reach --out); default: tasks return rows and this process writes the shards.")]
 MeshesOpt = Annotated[str, typer.Option("--meshes", help="ShapeNet root/synset folder, mesh folder, mesh file, or procedural:N[:SEED].")]
 ForwardOpt = Annotated[Optional[str], typer.Option(help="Source axis pointing to the vehicle front (+x -x +y -y +z -z); ShapeNet: -z.")]
 UpOpt = Annotated[Optional[str], typer.Option(help="Source axis pointing up; ShapeNet: +y.")]
@@ -123,6 +124,7 @@ def render(
     up: UpOpt = None,
     real_length: RealLengthOpt = 4.5,
     max_rows: Annotated[int, typer.Option(help="Roll over to a new shard after this many sweeps.")] = 1200,
+    shard_instances: ShardInstancesOpt = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete the output folder first.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
@@ -148,7 +150,8 @@ def render(
     summary = _run_with_progress(
         "render", len(items),
         lambda on_progress: render_dataset(
-            items, config, out, executor=run_on, splits=splits, max_rows=max_rows, overwrite=overwrite, on_progress=on_progress
+            items, config, out, executor=run_on, splits=splits, max_rows=max_rows, overwrite=overwrite,
+            shard_instances=shard_instances, on_progress=on_progress
         ),
     )
     _print_summary("render", out, summary, [
@@ -178,6 +181,7 @@ def sdf(
     up: UpOpt = None,
     real_length: RealLengthOpt = 4.5,
     max_rows: Annotated[int, typer.Option(help="Roll over to a new shard after this many meshes.")] = 64,
+    shard_instances: ShardInstancesOpt = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete the output folder first.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
@@ -196,7 +200,8 @@ def sdf(
     summary = _run_with_progress(
         "sdf", len(items),
         lambda on_progress: sdf_dataset(
-            items, config, out, executor=run_on, splits=splits, max_rows=max_rows, overwrite=overwrite, on_progress=on_progress
+            items, config, out, executor=run_on, splits=splits, max_rows=max_rows, overwrite=overwrite,
+            shard_instances=shard_instances, on_progress=on_progress
         ),
     )
     per_mesh = summary.seconds / max(summary.instances - summary.resumed_instances, 1)
@@ -229,6 +234,7 @@ def extract(
     executor: ExecutorOpt = "local",
     ray_address: RayAddressOpt = None,
     max_rows: Annotated[int, typer.Option(help="Roll over to a new shard after this many sweeps.")] = 1200,
+    shard_instances: ShardInstancesOpt = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete the output folder first.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
@@ -249,7 +255,8 @@ def extract(
     summary = _run_with_progress(
         "extract", len(plan.items),
         lambda on_progress: extract_dataset(
-            plan, config, out, executor=run_on, split=split, max_rows=max_rows, overwrite=overwrite, on_progress=on_progress
+            plan, config, out, executor=run_on, split=split, max_rows=max_rows, overwrite=overwrite,
+            shard_instances=shard_instances, on_progress=on_progress
         ),
     )
     _print_summary("extract", out, summary, [

@@ -20,6 +20,15 @@ that says how one instance becomes one group of rows. Every job built on it (``p
 - A job may return side files of an instance (e.g. ``ground_truth/<id>.npy``) with its rows: this
   process writes each atomically through the same storage, before the shard listing the instance
   is committed, so tasks never need to see the output folder.
+- With ``shard_instances=K`` the tasks write their own shards instead: each task takes K
+  consecutive instances (in instance-id order), processes them, writes their side files and their
+  one shard (``<kind>-<c>.parquet`` for the c-th group of K) straight to the output, and returns
+  only the shard's record; this process assembles the manifest from them, in group order. The
+  layout depends on K alone, so every executor and worker count still gives the same bytes, and
+  the rows never pass through this process (its own cost per instance, which bounds how far one
+  job scales, drops to the bookkeeping). Every worker must then reach the output (an ``s3://``
+  prefix, or a folder they all mount). A group whose task fails after its retries is recorded as
+  failures of its instances.
 
 :func:`render_dataset` is the render job (LiDAR sweeps, :data:`~data_manifests.SWEEPS` shards).
 """
@@ -167,6 +176,35 @@ def _run_one(
     return item.instance_id, table, source, None, (rest[0] if rest else {})
 
 
+def _run_group(
+    shared: tuple[ProcessFn, Any, ShardKind, int | None, Location], task: tuple[int, list[tuple[MeshItem, str]]]
+) -> tuple[list[ShardInfo], list[dict], list[dict]]:
+    """One group of instances as an executor task that writes its own shard (``shard_instances``).
+
+    Processes every instance as :func:`_run_one` does, writes the side files and then the group's
+    shard (index ``c``, all its rows) through the output's storage, and returns (the shard's record
+    (none when no instance gave rows), the source records, the failure records).
+    """
+    process, payload, kind, row_group_size, out = shared
+    index, tasks = task
+    store = open_storage(out)
+    sources: list[dict] = []
+    failures: list[dict] = []
+    infos: list[ShardInfo] = []
+    with ShardWriter(store, kind, start_index=index, max_rows=2**62, max_bytes=2**62, row_group_size=row_group_size,
+                     on_close=infos.append) as writer:
+        for item_split in tasks:
+            _, table, source, failure, files = _run_one((process, payload), item_split)
+            if failure is not None:
+                failures.append(failure)
+                continue
+            for name, data in files.items():
+                _write_member(store, name, data)
+            sources.append(source)
+            writer.write(table)
+    return infos, sources, failures
+
+
 def run_instance_job(
     items: list[MeshItem],
     job: InstanceJob,
@@ -177,6 +215,7 @@ def run_instance_job(
     splits: dict[str, str] | None = None,
     max_rows: int = 1200,
     max_bytes: int = 128 * 2**20,
+    shard_instances: int | None = None,
     overwrite: bool = False,
     on_progress: Callable[[int, int, str], None] | None = None,
     job_extra: dict | None = None,
@@ -190,10 +229,14 @@ def run_instance_job(
     ``items`` are :class:`~pcgen.meshes.sources.MeshItem` or any picklable object with the same
     ``instance_id`` and ``source`` attributes (``pcgen extract`` passes its track items).
     ``splits`` maps instance id to split name (default ``"all"``). Shards roll over at
-    ``max_rows`` rows or ``max_bytes`` Arrow bytes, only between instances. ``on_progress(done,
-    total, instance_id)`` is called after each instance. ``job_extra`` is merged into the hashed
-    job config. Raises :class:`JobError` when the job cannot start.
+    ``max_rows`` rows or ``max_bytes`` Arrow bytes, only between instances; with
+    ``shard_instances`` K, each task writes the shard of K consecutive instances itself (module
+    docstring) and the thresholds are not used. ``on_progress(done, total, instance_id)`` is called
+    after each instance (each group of K). ``job_extra`` is merged into the hashed job config.
+    Raises :class:`JobError` when the job cannot start.
     """
+    if shard_instances is not None and shard_instances < 1:
+        raise ValueError(f"shard_instances must be >= 1, got {shard_instances}")
     start = time.perf_counter()
     if executor is None:
         executor = ExecutorConfig(workers=workers)
@@ -215,6 +258,7 @@ def run_instance_job(
         "splits": {i: splits.get(i, "all") for i in ids},
         "max_rows": max_rows,
         "max_bytes": max_bytes,
+        **({"shard_instances": shard_instances} if shard_instances else {}),  # absent: the hashes of before
         **(job_extra or {}),
     }
     chash = config_hash(job_config)
@@ -276,6 +320,9 @@ def run_instance_job(
         pending_sources[:] = [s for s in pending_sources if s not in moved]
         manifest.write(manifest_path)
 
+    if shard_instances:
+        _run_groups(items, skip, job, store, manifest, executor, shard_instances, splits, on_progress)
+        return _finish(job, store, manifest, summary, start)
     tasks = [(it, splits.get(it.instance_id, "all")) for it in todo]
     done_count = len(items) - len(todo)
     with contextlib.ExitStack() as stack:
@@ -310,16 +357,62 @@ def run_instance_job(
             done_count += 1
             if on_progress is not None:
                 on_progress(done_count, len(items), iid)
+    return _finish(job, store, manifest, summary, start)
 
+
+def _run_groups(
+    items: list[MeshItem], skip: set[str], job: InstanceJob, store: Storage, manifest: Manifest,
+    executor: ExecutorConfig, size: int, splits: dict[str, str], on_progress: Callable[[int, int, str], None] | None,
+) -> None:
+    """The ``shard_instances`` loop: groups of ``size`` instances, each a task writing its own shard.
+
+    A group is recorded (its shard, sources and failures) in one manifest write, so a resumed job
+    finds every group complete or absent; ``skip`` (instances of kept shards and recorded failures)
+    leaves out the groups already done. A group's instances in ``skip`` are not processed again.
+    """
+    groups = [items[i : i + size] for i in range(0, len(items), size)]
+    tasks = [
+        (c, [(it, splits.get(it.instance_id, "all")) for it in group if it.instance_id not in skip])
+        for c, group in enumerate(groups)
+    ]
+    tasks = [t for t in tasks if t[1]]
+    done_count = len(items) - sum(len(t[1]) for t in tasks)
+    manifest_path = store.member(MANIFEST_NAME)
+    with open_executor(executor) as pool:
+        manifest.write(manifest_path)
+        shared = (job.process, job.payload, job.kind, job.row_group_size, store.location)
+        for outcome in pool.imap(_run_group, tasks, shared=shared):
+            _, group = outcome.arg
+            if outcome.ok:
+                infos, sources, failures = outcome.value
+            else:
+                log.error("a group of %d instances failed (%d attempt(s)):\n%s", len(group), outcome.failure.attempts,
+                          outcome.failure.traceback)
+                infos, sources = [], []
+                failures = [{"instance_id": it.instance_id, "source": it.source, "reason": outcome.failure.reason}
+                            for it, _ in group]
+            for f in failures:
+                log.warning("skipping %s: %s", f["instance_id"], f["reason"])
+            manifest.shards.extend(infos)
+            manifest.sources.extend(sources)
+            manifest.failures.extend(failures)
+            manifest.write(manifest_path)
+            done_count += len(group)
+            if on_progress is not None:
+                on_progress(done_count, len(items), group[-1][0].instance_id)
+
+
+def _finish(job: InstanceJob, store: Storage, manifest: Manifest, summary: JobSummary, start: float) -> JobSummary:
+    """Mark the manifest complete with its expectations and totals, write it, fill in the summary."""
     manifest.expectations = job.expectations(list(manifest.sources))
     manifest.status = "complete"
     manifest.totals = {
         "instances": len(manifest.sources),
-        **job.totals(out, manifest),
+        **job.totals(store.location, manifest),
         "failures": len(manifest.failures),
         "seconds": round(time.perf_counter() - start, 3),
     }
-    manifest.write(manifest_path)
+    manifest.write(store.member(MANIFEST_NAME))
     _fill_summary(summary, manifest)
     summary.seconds = time.perf_counter() - start
     return summary
@@ -414,6 +507,7 @@ def render_dataset(
     splits: dict[str, str] | None = None,
     max_rows: int = 1200,
     max_bytes: int = 128 * 2**20,
+    shard_instances: int | None = None,
     overwrite: bool = False,
     on_progress: Callable[[int, int, str], None] | None = None,
     job_extra: dict | None = None,
@@ -421,7 +515,7 @@ def render_dataset(
     """Render ``items`` into sweep shards under ``out_dir`` (a folder or ``s3://`` prefix); resumes.
 
     ``executor`` runs the vehicles (default: ``workers`` local processes; see
-    :func:`run_instance_job`). ``splits`` maps instance id to split name (default ``"all"``).
+    :func:`run_instance_job`, also for ``shard_instances``: tasks that write their own shards). ``splits`` maps instance id to split name (default ``"all"``).
     ``on_progress(done, total, instance_id)`` is called after each vehicle. Returns a
     :class:`RenderSummary`.
     """
@@ -438,6 +532,7 @@ def render_dataset(
         splits=splits,
         max_rows=max_rows,
         max_bytes=max_bytes,
+        shard_instances=shard_instances,
         overwrite=overwrite,
         on_progress=on_progress,
         job_extra=job_extra,

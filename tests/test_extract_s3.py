@@ -186,6 +186,25 @@ def test_extract_from_s3_on_ray_gives_the_local_executor_bytes(s3, ray_runtime, 
         assert (tmp_path / "ray" / rel).read_bytes() == (tmp_path / "local" / rel).read_bytes()
 
 
+def test_ray_tasks_write_their_own_shards_from_s3_to_s3(s3, ray_runtime, tmp_path):
+    """--shard-instances: each Ray task reads its scans from S3 and writes its side files and shard to S3."""
+    scene = scenes.write_kitti_tracking(tmp_path / "log" / "training")
+    url = upload(scene.root.parent, f"{s3}/inputs/kitti-groups")
+    args = ["--format", "kitti-tracking", "--shard-instances", "1"]
+    out = f"{s3}/runs/kitti-groups"
+    _extract(url, tmp_path / "local", *args)
+    _extract(url, out, *args, "--executor", "ray")
+    local, remote = Manifest.load(tmp_path / "local"), Manifest.load(out)
+    assert [(s.path, s.sha256) for s in remote.shards] == [(s.path, s.sha256) for s in local.shards]
+    assert len(remote.shards) == len(remote.sources) >= 2  # one shard per vehicle
+    store = open_storage(out)
+    side = [(src[k], src[f"{k}_sha256"]) for src in remote.sources for k in ("ground_truth", "world_poses") if k in src]
+    assert len(side) >= 2
+    for rel, sha in side:
+        assert store.sha256(rel) == sha and store.read_bytes(rel) == (tmp_path / "local" / rel).read_bytes()
+    assert validate_dataset(out).ok
+
+
 # -- errors -------------------------------------------------------------------------------------------
 def test_missing_s3_inputs_are_named_by_url(s3, tmp_path):
     r = runner.invoke(pcgen_app, ["extract", f"{s3}/inputs/nothing-here", "--out", str(tmp_path / "o")])

@@ -144,6 +144,53 @@ def test_a_failing_task_is_retried_then_recorded_and_the_others_written(ray_runt
     assert report.ok, report.render_text()
 
 
+# -- tasks that write their own shards ------------------------------------------------------------
+
+
+def test_tasks_writing_their_own_shards_give_the_same_bytes_everywhere(ray_runtime, tmp_path):
+    items = resolve_meshes("procedural:5")
+    ids = sorted(it.instance_id for it in items)  # jobs group instances in id order
+    bad = ids[3]
+    flat = lambda out: [row for shard in _rows(out) for row in shard]  # noqa: E731
+    default = render_dataset(items, _config(), tmp_path / "default")
+    runs = {}
+    for name, executor in [("local", ExecutorConfig()), ("local-2", ExecutorConfig(workers=2)), ("ray", ExecutorConfig("ray"))]:
+        runs[name] = render_dataset(items, _config(), tmp_path / name, executor=executor, shard_instances=2)
+    m = Manifest.load(tmp_path / "ray")
+    assert [s.path for s in m.shards] == ["sweeps-00000.parquet", "sweeps-00001.parquet", "sweeps-00002.parquet"]
+    assert [len(s.keys) for s in m.shards] == [2, 2, 1] and m.config["shard_instances"] == 2
+    assert _shards(tmp_path / "local") == _shards(tmp_path / "local-2") == _shards(tmp_path / "ray")
+    assert flat(tmp_path / "ray") == flat(tmp_path / "default")  # the same rows, grouped by 2 vehicles
+    assert runs["ray"].sweeps == default.sweeps and runs["ray"].points == default.points
+    assert validate_dataset(tmp_path / "ray").ok
+    assert "shard_instances" not in Manifest.load(tmp_path / "default").config
+
+    # Interrupted after the first group, resumed on Ray: the same bytes.
+    class Killed(Exception):
+        pass
+
+    def die_after_first_group(done, total, iid):
+        raise Killed
+
+    with pytest.raises(Killed):
+        render_dataset(items, _config(), tmp_path / "cut", shard_instances=2, on_progress=die_after_first_group)
+    assert len(Manifest.load(tmp_path / "cut").shards) == 1
+    resumed = render_dataset(items, _config(), tmp_path / "cut", executor=ExecutorConfig("ray"), shard_instances=2)
+    assert resumed.resumed_instances == 2 and _shards(tmp_path / "cut") == _shards(tmp_path / "local")
+
+    # A group whose task keeps raising: retried, then every instance of it recorded; the other groups written.
+    attempts = tmp_path / "attempts"
+    attempts.mkdir()
+    job = _flaky_job(attempts, bad)
+    s = run_instance_job(items, job, tmp_path / "flaky", executor=ExecutorConfig("ray", max_retries=1), shard_instances=2)
+    assert len(list(attempts.iterdir())) == 2  # one attempt and one retry of the group holding `bad`
+    assert [f["instance_id"] for f in s.failures] == [ids[2], bad] and s.instances == 3
+    assert all(f["reason"] == f"RuntimeError: boom on {bad}" for f in s.failures)
+    assert [s.path for s in Manifest.load(tmp_path / "flaky").shards] == ["sweeps-00000.parquet", "sweeps-00002.parquet"]
+    report = validate_dataset(tmp_path / "flaky")
+    assert report.ok, report.render_text()
+
+
 # -- fit-latents --------------------------------------------------------------------------------
 
 

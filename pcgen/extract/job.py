@@ -255,13 +255,16 @@ def extract_dataset(
     split: str = "test",
     max_rows: int = 1200,
     max_bytes: int = 128 * 2**20,
+    shard_instances: int | None = None,
     overwrite: bool = False,
     on_progress: Callable[[int, int, str], None] | None = None,
 ) -> ExtractSummary:
     """Extract every vehicle of ``plan`` into sweep shards under ``out_dir``; resumes an interrupted run.
 
     ``out_dir`` is a folder or an ``s3://`` prefix; the side files (``ground_truth/``,
-    ``world_poses/``) are written there by this process, through the same storage as the shards.
+    ``world_poses/``) are written there through the same storage as the shards, by this process
+    (or, with ``shard_instances``, by the tasks, which then write their shards too; see
+    :func:`pcgen.job.run_instance_job`).
     All vehicles get split ``split``. ``on_progress(done, total, instance_id)`` is called after each.
     ``executor`` (a :class:`data_manifests.ExecutorConfig`, e.g. Ray) replaces ``workers``; its
     tasks read the scans under the plan's root, so every worker must see that folder (a local one
@@ -284,6 +287,7 @@ def extract_dataset(
         splits={it.instance_id: split for it in plan.items},
         max_rows=max_rows,
         max_bytes=max_bytes,
+        shard_instances=shard_instances,
         overwrite=overwrite,
         on_progress=on_progress,
         job_extra={"root": str(plan.root), "inputs": plan.inputs},

@@ -113,6 +113,7 @@ def sdf_dataset(
     splits: dict[str, str] | None = None,
     max_rows: int = DEFAULT_MAX_ROWS,
     max_bytes: int = 128 * 2**20,
+    shard_instances: int | None = None,
     overwrite: bool = False,
     on_progress: Callable[[int, int, str], None] | None = None,
 ) -> SdfSummary:
@@ -132,6 +133,7 @@ def sdf_dataset(
         splits=splits,
         max_rows=max_rows,
         max_bytes=max_bytes,
+        shard_instances=shard_instances,
         overwrite=overwrite,
         on_progress=on_progress,
     )
