@@ -45,6 +45,7 @@ __all__ = [
     "ObjectStorage",
     "Location",
     "is_url",
+    "as_location",
     "open_storage",
     "join",
     "split_member",
@@ -73,6 +74,12 @@ def is_url(location: Location | Storage) -> bool:
     if isinstance(location, Storage):
         return isinstance(location, ObjectStorage)
     return _URL.match(os.fspath(location)) is not None
+
+
+def as_location(location: Location) -> Path | str:
+    """A location as the toolkit keeps it: a :class:`~pathlib.Path` for a local path, the ``s3://``
+    URL string as given for object storage (a ``Path`` would collapse its ``//``)."""
+    return os.fspath(location) if is_url(location) else Path(location)
 
 
 def _bucket_key(location: Location) -> tuple[str, str]:

@@ -36,7 +36,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
 import re
 import time
 from collections.abc import Callable, Sequence
@@ -48,7 +47,7 @@ import numpy as np
 import torch
 
 from data_manifests.manifest import ManifestError
-from data_manifests.storage import Location, is_url, open_storage
+from data_manifests.storage import Location, as_location, is_url, open_storage
 from mvdeepsdf import __version__
 from mvdeepsdf.fitting import PROTOCOLS, FitJobConfig, run_fit_job
 from mvdeepsdf.latent_shards import LatentTable, read_latents, write_latents
@@ -88,11 +87,6 @@ class ReconstructError(ValueError):
     """Inputs of a reconstruction that do not fit together; the message names the folder."""
 
 
-def _location(value: Location) -> Path | str:
-    """A local path as a :class:`~pathlib.Path`, an ``s3://`` URL as the URL string (as given)."""
-    return os.fspath(value) if is_url(value) else Path(value)
-
-
 @dataclass(frozen=True)
 class ModelSpec:
     """One MV-DeepSDF run to reconstruct with."""
@@ -112,8 +106,8 @@ def parse_named(value: str, default_name: str) -> tuple[str, Path | str]:
         name, path = value.split("=", 1)
         if not _NAME.match(name):
             raise ReconstructError(f"{value!r}: method name {name!r} must be letters, digits, '_', '.', '+' or '-'")
-        return name, _location(path)
-    return default_name, _location(value)
+        return name, as_location(path)
+    return default_name, as_location(value)
 
 
 @dataclass(frozen=True)
@@ -161,7 +155,7 @@ class ReconstructConfig:
         for key in ("sweeps", "decoder", "out", "latents", "stacked_latents"):  # Paths, or URL strings
             value = getattr(self, key)
             if value is not None:
-                object.__setattr__(self, key, _location(value))
+                object.__setattr__(self, key, as_location(value))
         names = [m.name for m in self.models]
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
@@ -438,7 +432,7 @@ def read_reconstruction(folder: Location) -> list[tuple[str, Path | str]]:
         if not root.is_file(RECONSTRUCT_FILE):
             raise ReconstructError(f"{path}: not a finished reconstruction (written by `mvdeepsdf reconstruct`)")
         data = json.loads(root.read_text(RECONSTRUCT_FILE))
-        methods = [(m["name"], _location(m["meshes"])) for m in data["methods"]]
+        methods = [(m["name"], as_location(m["meshes"])) for m in data["methods"]]
         # Meshes live in FOLDER/<method>/meshes; prefer that, so a moved or relative folder still works.
         return [(name, root.member(f"{name}/meshes") if root.is_dir(f"{name}/meshes") else meshes) for name, meshes in methods]
     except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:

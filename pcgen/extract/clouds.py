@@ -27,8 +27,8 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from data_manifests.storage import is_url, read_bytes
-from pcgen.extract.items import ExtractError, as_location, where
+from data_manifests.storage import as_location, is_url, read_bytes
+from pcgen.extract.items import ExtractError, where
 from pcgen.extract.kitti import read_velodyne
 
 __all__ = ["CLOUD_SUFFIXES", "PointCloud", "read_point_cloud", "lzf_decompress"]

@@ -24,7 +24,6 @@ __all__ = [
     "LayoutError",
     "FrameBox",
     "TrackItem",
-    "as_location",
     "where",
     "track_size",
     "track_category",
@@ -38,11 +37,6 @@ class ExtractError(InstanceError):
 
 class LayoutError(JobError):
     """The input folder cannot be read at all (missing ROOT, wrong layout): a job-level error."""
-
-
-def as_location(path: str | Path) -> Path | str:
-    """An input file's location as the readers keep it: the ``s3://`` URL as given, or a :class:`Path`."""
-    return os.fspath(path) if is_url(path) else Path(path)
 
 
 def _relative(path: str | Path, root: str | Path | None) -> str:

@@ -33,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from data_manifests.storage import read_bytes
+from data_manifests.storage import as_location, read_bytes
 from pcgen.extract.geometry import ROTATION_TOLERANCE, rigid_transform, rotation_error
-from pcgen.extract.items import ExtractError, as_location, where
+from pcgen.extract.items import ExtractError, where
 
 __all__ = [
     "KittiCalibration",

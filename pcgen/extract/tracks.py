@@ -31,9 +31,9 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from data_manifests.storage import Storage, read_bytes, read_table
+from data_manifests.storage import Storage, as_location, read_bytes, read_table
 from pcgen.extract.geometry import ROTATION_TOLERANCE, rotation_error
-from pcgen.extract.items import LayoutError, as_location, where
+from pcgen.extract.items import LayoutError, where
 
 __all__ = [
     "BOX_COLUMNS",
