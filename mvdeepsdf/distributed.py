@@ -8,7 +8,8 @@ process group at all: every helper here is then a no-op, so single-process train
 the code it ran before distributed training existed.
 
 The trainers use the group like this: every rank computes the same global batch order from the
-seed, takes its contiguous part of each global batch, scales its loss by ``world_size`` over the
+seed, takes its part of each global batch (the decoder: the shapes it owns; MV-DeepSDF: a
+contiguous part, :func:`split_evenly`), scales its loss by ``world_size`` over the
 global batch size (DistributedDataParallel averages gradients over ranks, so the average is the
 gradient of the global batch's mean loss), and only rank 0 writes files; :func:`barrier` makes the
 others wait for those files where it matters.

@@ -38,7 +38,7 @@ from data_manifests.schemas import KIND_KEY, SDF_SAMPLES, VERSION_KEY
 from data_manifests.shards import ShardInfo
 from data_manifests.storage import Location, LocalStorage, Storage, open_storage
 
-__all__ = ["SdfDataError", "SdfSamples", "load_sdf_samples", "shape_batches"]
+__all__ = ["SdfDataError", "SdfSamples", "load_sdf_samples", "owned_shapes", "shape_batches"]
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,8 @@ class SdfSamples:
     """The SDF samples of J shapes, packed into one array.
 
     Shape ``j`` owns ``samples[offsets[j]:offsets[j + 1]]``, its first ``num_positive[j]`` rows
-    having ``sdf >= 0``.
+    having ``sdf >= 0``. A rank of a distributed run holds the samples of its own shapes only
+    (``held``); the others have empty slices, but their ids and provenance are known.
     """
 
     sdf_dir: Path | str
@@ -72,11 +73,17 @@ class SdfSamples:
     """(J,) provenance per shape: ``instance_id, source, split, mesh_sha256, metres_per_unit``."""
     fingerprint: str = ""
     """The manifest's config hash and shard checksums, hashed: identifies the data a run used."""
+    held: np.ndarray | None = None
+    """(J,) bool: the shapes whose samples are here (None: all of them)."""
 
     def __post_init__(self) -> None:
         j = len(self.instance_ids)
         if self.offsets.shape != (j + 1,) or self.num_positive.shape != (j,):
             raise ValueError(f"offsets {self.offsets.shape} / num_positive {self.num_positive.shape} do not fit {j} shapes")
+        if self.held is None:
+            object.__setattr__(self, "held", np.ones(j, dtype=bool))
+        elif self.held.shape != (j,):
+            raise ValueError(f"held {self.held.shape} does not fit {j} shapes")
 
     @property
     def num_shapes(self) -> int:
@@ -98,7 +105,8 @@ class SdfSamples:
         return self.samples[self.offsets[j] : self.offsets[j + 1]]
 
     def sample(
-        self, shapes: np.ndarray, n: int, rng: np.random.Generator, *, balanced: bool = True, rows: slice | None = None,
+        self, shapes: np.ndarray, n: int, rng: np.random.Generator, *, balanced: bool = True,
+        rows: slice | np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Draw ``n`` samples (with replacement) for each shape in ``shapes``.
 
@@ -107,9 +115,10 @@ class SdfSamples:
             n: samples per shape.
             rng: the generator all draws come from.
             balanced: half positive, half negative (the reference); else uniform over the shape.
-            rows: return only these rows of the batch (one rank's part of a global batch). The
-                generator advances as for the whole batch, so the part equals those rows of the
-                full draw and the next draw is the same whatever part was taken.
+            rows: return only these rows of the batch (a slice, or indices / a boolean mask: one
+                rank's part of a global batch). The generator advances as for the whole batch, so
+                the part equals those rows of the full draw and the next draw is the same whatever
+                part was taken. Every shape returned must be held.
 
         Returns:
             xyz (B', n, 3) float32 and sdf (B', n) float32; B' = B, or the length of ``rows``.
@@ -120,6 +129,9 @@ class SdfSamples:
         u = rng.random((len(shapes), n))  # the only draw: (B, n) uniforms in [0, 1)
         if rows is not None:
             shapes, u = shapes[rows], u[rows]
+        if not self.held[shapes].all():
+            missing = [self.instance_ids[j] for j in shapes if not self.held[j]]
+            raise ValueError(f"the samples of {missing[:3]} are not held by this process (another rank reads them)")
         start = self.offsets[shapes][:, None]
         count = self.counts[shapes][:, None]
         if balanced:
@@ -137,6 +149,11 @@ class SdfSamples:
             idx = start + np.minimum((u * count).astype(np.int64), count - 1)
         picked = self.samples[idx]
         return np.ascontiguousarray(picked[..., :3]), np.ascontiguousarray(picked[..., 3])
+
+
+def owned_shapes(shapes: np.ndarray, rank: int, world_size: int) -> np.ndarray:
+    """(B,) bool: which of the shape indices ``shapes`` belong to ``rank`` (shape j to rank j mod world_size)."""
+    return np.asarray(shapes, dtype=np.int64) % world_size == rank
 
 
 def shape_batches(num_shapes: int, shapes_per_batch: int, rng: np.random.Generator) -> list[np.ndarray]:
@@ -221,6 +238,8 @@ def load_sdf_samples(
     max_samples_per_shape: int | None = None,
     seed: int = 0,
     verify_checksums: bool = True,
+    rank: int = 0,
+    world_size: int = 1,
 ) -> SdfSamples:
     """Read an SDF data set folder into :class:`SdfSamples`.
 
@@ -231,6 +250,9 @@ def load_sdf_samples(
             subset; ``None``: all).
         seed: seeds the subset choice, with the instance id.
         verify_checksums: check every shard's sha256 against the manifest.
+        rank, world_size: keep the samples of this rank's shapes only (:func:`owned_shapes`: one
+            rank of a distributed run; ``held``). Every rank reads the small columns of all
+            rows and the samples of its own, so it holds about 1 / ``world_size`` of the data.
 
     Raises:
         SdfDataError: naming the folder, when it or its manifest is missing, the manifest is not of
@@ -238,6 +260,8 @@ def load_sdf_samples(
             is inconsistent (lengths, non-finite values, no samples), an instance id repeats, or
             nothing is left after the split filter.
     """
+    if not 0 <= rank < world_size:
+        raise ValueError(f"rank {rank} is not in 0 .. world_size - 1 = {world_size - 1}")
     root = open_storage(sdf_dir)
     manifest = _load_manifest(root)
     if max_samples_per_shape is not None and max_samples_per_shape < 1:
@@ -274,11 +298,13 @@ def load_sdf_samples(
         which = f" with split in {list(splits)}" if splits else ""
         raise _fail(root, f"no shapes{which} (the shards hold no usable rows)")
 
+    held = owned_shapes(np.arange(len(sizes)), rank, world_size)
     offsets = np.zeros(len(sizes) + 1, dtype=np.int64)
-    np.cumsum(sizes, out=offsets[1:])
+    np.cumsum(np.where(held, sizes, 0), out=offsets[1:])
     samples = np.empty((int(offsets[-1]), 4), dtype=np.float32)
     num_positive = np.zeros(len(sizes), dtype=np.int64)
-    log.info("reading %d shapes, %d samples (%.1f MiB) from %s", len(sizes), offsets[-1], samples.nbytes / 2**20, root)
+    log.info("reading %d shapes, %d samples (%.1f MiB) from %s%s", int(held.sum()), offsets[-1], samples.nbytes / 2**20,
+             root, f" (rank {rank} of {world_size}; {len(sizes)} shapes in all)" if world_size > 1 else "")
 
     # Pass 2: fill, a few rows at a time.
     filled = np.zeros(len(sizes), dtype=bool)
@@ -289,7 +315,7 @@ def load_sdf_samples(
             xyz_col, sdf_col = batch.column("xyz"), batch.column("sdf")
             for r, iid in enumerate(ids):
                 j = selected.get(iid)
-                if j is None:
+                if j is None or not held[j]:
                     continue
                 xyz = xyz_col[r].values.flatten().to_numpy(zero_copy_only=False).reshape(-1, 3)
                 sdf = sdf_col[r].values.to_numpy(zero_copy_only=False)
@@ -310,9 +336,9 @@ def load_sdf_samples(
                 out[:, 3] = sdf[order]
                 num_positive[j] = int(positive.sum())
                 filled[j] = True
-    if not filled.all():  # pragma: no cover - pass 1 and 2 read the same files
-        raise _fail(root, f"{int((~filled).sum())} shape(s) were listed but not read")
-    one_sided = [rows_meta[j]["instance_id"] for j in range(len(sizes)) if num_positive[j] in (0, sizes[j])]
+    if not filled[held].all():  # pragma: no cover - pass 1 and 2 read the same files
+        raise _fail(root, f"{int((~filled[held]).sum())} shape(s) were listed but not read")
+    one_sided = [rows_meta[j]["instance_id"] for j in np.flatnonzero(held) if num_positive[j] in (0, sizes[j])]
     if one_sided:
         log.warning("%d shape(s) have samples of one sign only (e.g. %s): they are drawn from that sign",
                     len(one_sided), one_sided[0])
@@ -332,4 +358,5 @@ def load_sdf_samples(
         num_positive=num_positive,
         sources=sources,
         fingerprint=fp.hexdigest(),
+        held=held,
     )

@@ -35,9 +35,11 @@ Run folder (a local folder or an ``s3://`` prefix; every file is written atomica
 ``resume=True`` continues from ``checkpoint.pt`` and reproduces an uninterrupted run (bitwise on
 the same device, thread count and number of ranks).
 
-Under ``torchrun`` (:mod:`mvdeepsdf.distributed`) every rank holds all samples and draws every
-global batch exactly as one process would (the same generator, advanced over the whole batch), then
-keeps its contiguous part of the batch's shapes: each shape is on one rank per epoch. The decoder
+Under ``torchrun`` (:mod:`mvdeepsdf.distributed`) the SDF data set is split across the ranks: shape
+j belongs to rank j mod N (:func:`mvdeepsdf.sdf_data.owned_shapes`), and each rank reads the
+samples of its own shapes only, so it holds about 1/N of them. Every rank draws every global batch
+exactly as one process would (the same generator, advanced over the whole batch) and trains on the
+batch's shapes it owns. The decoder
 is in DistributedDataParallel; the codes are not (their prior's backward touches only them): their
 dense (J, D) gradient is averaged over ranks by one all-reduce per step. Each rank's loss is the
 global batch's loss restricted to its shapes, times the number of ranks, so the averaged gradient
@@ -69,7 +71,7 @@ from mvdeepsdf.decoder import DECODER_PRESETS, DecoderConfig, DeepSDFDecoder, de
 from mvdeepsdf.latent_shards import write_latents
 from mvdeepsdf.distributed import DistInfo
 from mvdeepsdf.runs import DECODER_FILE, RunError, load_torch, save_decoder, save_torch, weights_id
-from mvdeepsdf.sdf_data import SdfSamples, load_sdf_samples, shape_batches
+from mvdeepsdf.sdf_data import SdfSamples, load_sdf_samples, owned_shapes, shape_batches
 from mvdeepsdf.tracking import MetricsLog
 
 __all__ = [
@@ -342,7 +344,7 @@ def _train_epoch(
     here = np.zeros(data.num_shapes, dtype=bool)  # shapes this rank trained on in this epoch
     model.train()
     for batch in shape_batches(data.num_shapes, min(cfg.shapes_per_batch, data.num_shapes), rng):
-        part = distributed.split_evenly(len(batch), world, dist.rank) if dist.enabled else None
+        part = owned_shapes(batch, dist.rank, world) if dist.enabled else None  # (B,) bool: this rank's shapes
         xyz_np, sdf_np = data.sample(batch, s, rng, balanced=cfg.balanced_sampling, rows=part)
         mine = batch if part is None else batch[part]  # (B_r,) this rank's shapes
         xyz = torch.from_numpy(xyz_np.reshape(-1, 3)).to(device, non_blocking=True)  # (B_r*S, 3)
@@ -456,7 +458,8 @@ def train_decoder(
         config: the training config (``None`` fields are resolved from ``epochs``).
         resume: continue from ``run_dir/checkpoint.pt`` (a fresh start when there is none).
         on_epoch: called after every epoch (the CLI's progress bar).
-        data: already loaded samples of ``sdf_dir`` (skips reading it again).
+        data: already loaded samples of ``sdf_dir`` (skips reading it again; under torchrun they
+            must hold at least this rank's shapes).
 
     Raises:
         SdfDataError: the SDF folder is missing, of another kind, incomplete or empty.
@@ -475,7 +478,8 @@ def train_decoder(
     if not resume and (has_ckpt or run.is_file(DECODER_FILE)):
         raise RunError(f"{run} already holds a training run; pass --resume to continue it or choose another --out")
     if data is None:
-        data = load_sdf_samples(sdf_dir, splits=cfg.splits, max_samples_per_shape=cfg.max_samples_per_shape, seed=cfg.seed)
+        data = load_sdf_samples(sdf_dir, splits=cfg.splits, max_samples_per_shape=cfg.max_samples_per_shape, seed=cfg.seed,
+                                rank=dist.rank, world_size=dist.world_size)
     if dist.is_main:
         run.make()
 

@@ -27,7 +27,7 @@ import torch
 from distributed_worker import decoder_config, mv_config
 from mvdeepsdf import distributed
 from mvdeepsdf.runs import load_decoder
-from mvdeepsdf.sdf_data import load_sdf_samples
+from mvdeepsdf.sdf_data import load_sdf_samples, owned_shapes
 from mvdeepsdf.set_data import SweepSetDataset
 from mvdeepsdf.train_decoder import CHECKPOINT_FILE, train_decoder
 from mvdeepsdf.train_mv import load_mv_model, train_mv
@@ -188,6 +188,26 @@ def test_sampling_a_part_equals_that_part_of_the_whole(sdf_dir):
     np.testing.assert_array_equal(pxyz, xyz[1:3])
     np.testing.assert_array_equal(psdf, sdf[1:3])
     assert full_rng.random() == part_rng.random(), "the generator must advance as for the whole batch"
+
+
+def test_sdf_ranks_hold_disjoint_parts_of_the_data(sdf_dir):
+    full = load_sdf_samples(sdf_dir)
+    parts = [load_sdf_samples(sdf_dir, rank=r, world_size=2) for r in range(2)]
+    assert [p.held.tolist() for p in parts] == [[True, False, True], [False, True, False]]
+    assert sum(p.nbytes for p in parts) == full.nbytes and max(p.nbytes for p in parts) < full.nbytes
+    for p in parts:
+        assert p.instance_ids == full.instance_ids and p.fingerprint == full.fingerprint and p.sources == full.sources
+        for j in np.flatnonzero(p.held):
+            np.testing.assert_array_equal(p.shape_samples(j), full.shape_samples(j))
+            assert p.num_positive[j] == full.num_positive[j]
+    batch, rng = np.array([2, 1, 0]), np.random.default_rng(5)
+    mine = owned_shapes(batch, 1, 2)
+    xyz, _ = parts[1].sample(batch, 16, np.random.default_rng(5), rows=mine)
+    np.testing.assert_array_equal(xyz, full.sample(batch, 16, rng)[0][mine])
+    with pytest.raises(ValueError, match="not held"):
+        parts[1].sample(batch, 16, np.random.default_rng(5))
+    with pytest.raises(ValueError, match="rank 2"):
+        load_sdf_samples(sdf_dir, rank=2, world_size=2)
 
 
 def test_set_dataset_ranks_read_disjoint_shards(sets):  # noqa: F811
