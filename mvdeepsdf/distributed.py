@@ -217,6 +217,23 @@ def broadcast_object(obj: Any, src: int = 0) -> Any:
     return box[0]
 
 
+SHARED_RUN_HINT = ("with ranks on several machines the run folder must be storage every rank sees: an s3:// prefix "
+                   "or a shared file system")
+"""What :func:`check_same` tells the user when the ranks see different run folders."""
+
+
+def check_same(value: Any, what: str, hint: str = "") -> None:
+    """Raise :class:`~mvdeepsdf.runs.RunError` on every rank unless every rank holds the same ``value``.
+
+    ``what`` names the value in the message (with each rank's), ``hint`` says what to do. A no-op
+    without a process group.
+    """
+    values = all_gather_objects(value)
+    if any(v != values[0] for v in values):
+        seen = ", ".join(f"rank {r}: {v!r}" for r, v in enumerate(values))
+        raise RunError(f"the ranks disagree on {what} ({seen}){'; ' + hint if hint else ''}")
+
+
 def wrap_ddp(module: nn.Module, info: DistInfo) -> nn.Module:
     """``module`` in DistributedDataParallel when there are several ranks, else ``module`` itself.
 

@@ -475,7 +475,9 @@ def train_decoder(
     device = dist.device
     run = open_storage(run_dir)
     has_ckpt = run.is_file(CHECKPOINT_FILE)
-    if not resume and (has_ckpt or run.is_file(DECODER_FILE)):
+    has_decoder = run.is_file(DECODER_FILE)
+    distributed.check_same((has_ckpt, has_decoder), f"what {run} holds (checkpoint, decoder)", distributed.SHARED_RUN_HINT)
+    if not resume and (has_ckpt or has_decoder):
         raise RunError(f"{run} already holds a training run; pass --resume to continue it or choose another --out")
     if data is None:
         data = load_sdf_samples(sdf_dir, splits=cfg.splits, max_samples_per_shape=cfg.max_samples_per_shape, seed=cfg.seed,
@@ -500,6 +502,7 @@ def train_decoder(
         log.info("resuming %s at epoch %d of %d", run, start_epoch, cfg.epochs)
     elif resume:
         log.warning("%s has no %s: starting from scratch", run, CHECKPOINT_FILE)
+    distributed.check_same(start_epoch, f"the epoch {run.member(CHECKPOINT_FILE)} resumes from", distributed.SHARED_RUN_HINT)
     if start_epoch > cfg.epochs:
         raise RunError(f"{run.member(CHECKPOINT_FILE)} is at epoch {start_epoch}, beyond epochs = {cfg.epochs}")
     distributed.barrier()  # every rank has checked and read the run folder before rank 0 writes to it

@@ -218,6 +218,7 @@ def train_mv(
     start = 0
     ckpt = run.member(CHECKPOINT_FILE)
     has_ckpt = run.is_file(CHECKPOINT_FILE)
+    distributed.check_same(has_ckpt, f"whether {ckpt} exists", distributed.SHARED_RUN_HINT)
     if resume and has_ckpt:
         payload = load_torch(run, CHECKPOINT_FILE, "MV-DeepSDF checkpoint")
         if payload.get("config") != config.to_dict():
@@ -228,6 +229,7 @@ def train_mv(
         log.info("resuming %s after epoch %d", run, start)
     elif not resume and has_ckpt:
         raise RunError(f"{run} already holds a training run; pass --resume to continue it or use another --out")
+    distributed.check_same(start, f"the epoch {ckpt} resumes from", distributed.SHARED_RUN_HINT)
     distributed.barrier()  # every rank has checked and read the run folder before rank 0 writes to it
     if dist.is_main:
         atomic_json(run.member("config.json"), config.to_dict())

@@ -12,6 +12,7 @@ process with the same tolerance.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import shutil
@@ -151,6 +152,41 @@ def test_resume_under_two_ranks_equals_uninterrupted(two_ranks):
 
 
 # -- pieces that need no second process ----------------------------------------------------------
+SPLIT_VIEW_WORKER = """
+import os, sys
+from mvdeepsdf import distributed
+from mvdeepsdf.runs import RunError
+from mvdeepsdf.train_decoder import TrainDecoderConfig, train_decoder
+import json
+spec = json.loads(open(sys.argv[1]).read())
+run = spec["runs"][int(os.environ["RANK"])]  # as if each machine had its own local run folder
+try:
+    train_decoder(spec["sdf"], run, TrainDecoderConfig.from_dict(spec["config"]), resume=True)
+except RunError as exc:
+    print(f"RunError: {exc}", file=sys.stderr)
+    raise SystemExit(3)
+finally:
+    distributed.cleanup()
+"""
+
+
+def test_ranks_that_see_different_run_folders_stop_with_a_clear_error(sdf_dir, tmp_path):
+    cfg = decoder_config()
+    train_decoder(sdf_dir, tmp_path / "rank0", dataclasses.replace(cfg, epochs=1))  # a checkpoint only rank 0 sees
+    (tmp_path / "rank1").mkdir()
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps({"sdf": str(sdf_dir), "runs": [str(tmp_path / "rank0"), str(tmp_path / "rank1")],
+                                "config": cfg.to_dict()}))
+    script = tmp_path / "worker.py"
+    script.write_text(SPLIT_VIEW_WORKER)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", str(script), str(spec)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                       cwd=WORKER.parent)
+    assert r.returncode != 0
+    assert "the ranks disagree on what" in r.stderr and "shared file system" in r.stderr, r.stderr[-3000:]
+    assert not (tmp_path / "rank1" / CHECKPOINT_FILE).exists()
+
+
 def test_single_process_needs_no_group(monkeypatch):
     for name in ("RANK", "WORLD_SIZE", "LOCAL_RANK"):
         monkeypatch.delenv(name, raising=False)
