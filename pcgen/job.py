@@ -58,7 +58,7 @@ from data_manifests import (
     recover_shards,
 )
 from data_manifests.executor import ExecutorConfig, check_executor, open_executor
-from data_manifests.storage import LocalStorage, Location, Storage, open_storage
+from data_manifests.storage import Location, Storage, open_storage
 from pcgen import __version__
 from pcgen.meshes.sources import MeshError, MeshItem, load_mesh
 from pcgen.raycast import check_backend
@@ -199,7 +199,7 @@ def _run_group(
                 failures.append(failure)
                 continue
             for name, data in files.items():
-                _write_member(store, name, data)
+                store.write_atomic(name, data)  # a local folder is made as needed
             sources.append(source)
             writer.write(table)
     return infos, sources, failures
@@ -351,7 +351,7 @@ def run_instance_job(
                 manifest.failures.append(failure)
             else:
                 for name, data in files.items():  # before writer.write, which may commit the shard
-                    _write_member(store, name, data)
+                    store.write_atomic(name, data)  # a local folder is made as needed
                 pending_sources.append(source)
                 writer.write(table)
             done_count += 1
@@ -416,13 +416,6 @@ def _finish(job: InstanceJob, store: Storage, manifest: Manifest, summary: JobSu
     _fill_summary(summary, manifest)
     summary.seconds = time.perf_counter() - start
     return summary
-
-
-def _write_member(store: Storage, name: str, data: bytes) -> None:
-    """Write side file ``name`` (relative to the output) atomically, making its local folder first."""
-    if isinstance(store, LocalStorage):
-        store.member(name).parent.mkdir(parents=True, exist_ok=True)
-    store.write_atomic(name, data)
 
 
 def _fill_summary(summary: JobSummary, manifest: Manifest) -> None:
