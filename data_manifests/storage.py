@@ -1,8 +1,9 @@
 """Where a data set lives: a local folder or an object-store prefix (``s3://bucket/prefix``), one interface.
 
 Jobs and readers reach their shards and manifests through a :class:`Storage` (a folder) made by
-:func:`open_storage`, or through the file-level helpers (:func:`read_table`, :func:`read_schema`,
-:func:`parquet_file`) for one member given by its full location:
+:func:`open_storage`, or through the file-level helpers (:func:`read_bytes`,
+:func:`write_bytes_atomic`, :func:`read_table`, :func:`read_schema`, :func:`parquet_file`) for one
+member given by its full location:
 
 - :class:`LocalStorage` -- a folder on disk. Writes go through :mod:`data_manifests.atomic`
   (temporary file, fsync, rename, fsync of the folder), so local files, their bytes and the
