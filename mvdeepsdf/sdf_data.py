@@ -151,6 +151,12 @@ class SdfSamples:
         return np.ascontiguousarray(picked[..., :3]), np.ascontiguousarray(picked[..., 3])
 
 
+def _row_groups_of(pf: pq.ParquetFile, rows: list[int]) -> list[int]:
+    """Indices of the row groups of ``pf`` that hold any of the (sorted) row indices ``rows``."""
+    ends = np.cumsum([pf.metadata.row_group(g).num_rows for g in range(pf.metadata.num_row_groups)])
+    return sorted({int(g) for g in np.searchsorted(ends, rows, side="right")})
+
+
 def owned_shapes(shapes: np.ndarray, rank: int, world_size: int) -> np.ndarray:
     """(B,) bool: which of the shape indices ``shapes`` belong to ``rank`` (shape j to rank j mod world_size)."""
     return np.asarray(shapes, dtype=np.int64) % world_size == rank
@@ -268,7 +274,7 @@ def load_sdf_samples(
         raise ValueError(f"max_samples_per_shape must be >= 1 or None, got {max_samples_per_shape}")
 
     # Pass 1: sizes only (scalar columns), to allocate the final array once.
-    files: list[tuple[str, pq.ParquetFile]] = []
+    files: list[tuple[str, pq.ParquetFile, list[int]]] = []  # (name, file, row groups holding this rank's shapes)
     selected: dict[str, int] = {}
     rows_meta: list[dict] = []
     sizes: list[int] = []
@@ -277,12 +283,12 @@ def load_sdf_samples(
         if rel.is_absolute() or ".." in rel.parts or "\\" in info.path:
             raise _fail(root, f"shard path {info.path!r} leaves the folder")
         pf = _check_shard(root, info, verify_checksums)
-        files.append((rel.name, pf))
+        mine: list[int] = []  # rows of this shard with this rank's shapes
         cols = ["instance_id", "num_samples", "split", "source", "mesh_sha256", "metres_per_unit"]
         table = pf.read(columns=cols)
         if table.num_rows != info.rows:
             raise _fail(root, f"shard {info.path} has {table.num_rows} rows, the manifest says {info.rows}")
-        for row in table.to_pylist():
+        for r, row in enumerate(table.to_pylist()):
             iid = row["instance_id"]
             if splits and row["split"] not in splits:
                 continue
@@ -290,10 +296,13 @@ def load_sdf_samples(
                 raise _fail(root, f"instance {iid!r} appears in more than one row (shard {info.path})")
             if row["num_samples"] < 1:
                 raise _fail(root, f"shard {info.path}: instance {iid!r} has no samples")
+            if owned_shapes(np.array([len(rows_meta)]), rank, world_size)[0]:
+                mine.append(r)
             selected[iid] = len(rows_meta)
             rows_meta.append(row)
             n = int(row["num_samples"])
             sizes.append(n if max_samples_per_shape is None else min(n, max_samples_per_shape))
+        files.append((rel.name, pf, _row_groups_of(pf, mine)))
     if not rows_meta:
         which = f" with split in {list(splits)}" if splits else ""
         raise _fail(root, f"no shapes{which} (the shards hold no usable rows)")
@@ -308,8 +317,11 @@ def load_sdf_samples(
 
     # Pass 2: fill, a few rows at a time.
     filled = np.zeros(len(sizes), dtype=bool)
-    for shard_name, pf in files:
-        for batch in pf.iter_batches(batch_size=_READ_BATCH_ROWS, columns=["instance_id", "num_samples", "xyz", "sdf"]):
+    for shard_name, pf, groups in files:  # only the row groups with this rank's shapes (SDF shards: one per mesh)
+        if not groups:
+            continue
+        columns = ["instance_id", "num_samples", "xyz", "sdf"]
+        for batch in pf.iter_batches(batch_size=_READ_BATCH_ROWS, row_groups=groups, columns=columns):
             ids = batch.column("instance_id").to_pylist()
             nums = batch.column("num_samples").to_numpy()
             xyz_col, sdf_col = batch.column("xyz"), batch.column("sdf")

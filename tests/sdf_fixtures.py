@@ -121,17 +121,20 @@ def write_sdf_dataset(
     status: str = STATUS_COMPLETE,
     max_rows: int = 2,
     split: str = "all",
+    row_group_size: int | None = 128,
 ) -> Path:
     """Write an SDF data set folder (shards + ``manifest.json``) of ``shapes``; returns ``out``.
 
     ``kind`` and ``status`` let tests write a wrong manifest on purpose; ``max_rows`` makes several
-    shards. Instance ids are the shape names.
+    shards; ``row_group_size=1`` writes one row group per mesh, as ``pcgen sdf`` does. Instance ids
+    are the shape names.
     """
     shapes = list(SHAPES.values()) if shapes is None else shapes
     out = Path(out)
     manifest = Manifest.for_kind(SDF_SAMPLES, created_by="tests.sdf_fixtures", config={"samples": samples, "seed": seed})
     manifest.kind = kind
-    with ShardWriter(out, SDF_SAMPLES, max_rows=max_rows, on_close=manifest.shards.append) as writer:
+    with ShardWriter(out, SDF_SAMPLES, max_rows=max_rows, row_group_size=row_group_size,
+                     on_close=manifest.shards.append) as writer:
         for i, shape in enumerate(shapes):
             rng = np.random.default_rng([seed, i])
             xyz, sdf = sample_sdf(shape, samples, rng)

@@ -226,7 +226,9 @@ def test_sampling_a_part_equals_that_part_of_the_whole(sdf_dir):
     assert full_rng.random() == part_rng.random(), "the generator must advance as for the whole batch"
 
 
-def test_sdf_ranks_hold_disjoint_parts_of_the_data(sdf_dir):
+@pytest.mark.parametrize("row_group_size", [128, 1])  # 1: one group per mesh (pcgen sdf), so ranks skip the others'
+def test_sdf_ranks_hold_disjoint_parts_of_the_data(row_group_size, tmp_path):
+    sdf_dir = write_sdf_dataset(tmp_path / "sdf", samples=2000, row_group_size=row_group_size)
     full = load_sdf_samples(sdf_dir)
     parts = [load_sdf_samples(sdf_dir, rank=r, world_size=2) for r in range(2)]
     assert [p.held.tolist() for p in parts] == [[True, False, True], [False, True, False]]
