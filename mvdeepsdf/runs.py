@@ -59,18 +59,18 @@ def save_torch(run: Location | Storage, name: str, payload: Any) -> None:
     store.write_atomic(name, buf.getvalue())
 
 
-def load_torch(run: Location | Storage, name: str, what: str) -> Any:
+def load_torch(run: Location | Storage, name: str, what: str, missing: str = "not found") -> Any:
     """The payload of the member ``name`` of a run folder (tensors on the CPU, weights only).
 
     Raises:
-        FileNotFoundError: the member is missing.
-        RunError: it is unreadable or not a torch file; ``what`` names what it should be.
+        RunError: the member is missing (the message is its location and ``missing``), unreadable
+            or not a torch file (``what`` names what it should be).
     """
     store = open_storage(run)
     try:
         data = store.read_bytes(name)
     except FileNotFoundError:
-        raise
+        raise RunError(f"{store.member(name)}: {missing}") from None
     except (OSError, StorageError) as exc:
         raise RunError(f"{store.member(name)}: cannot read the {what}: {exc}") from exc
     try:
@@ -96,10 +96,8 @@ def save_decoder(run_dir: Location | Storage, decoder: DeepSDFDecoder, epoch: in
 def load_decoder(run_dir: Location | Storage, device: str | torch.device = "cpu") -> tuple[DeepSDFDecoder, str]:
     """The decoder of a run folder (in eval mode) and its id."""
     path = open_storage(run_dir).member(DECODER_FILE)
-    try:
-        payload = load_torch(run_dir, DECODER_FILE, "decoder checkpoint")
-    except FileNotFoundError:
-        raise RunError(f"{path}: no trained decoder here (expected {DECODER_FILE} written by `mvdeepsdf train-decoder`)") from None
+    payload = load_torch(run_dir, DECODER_FILE, "decoder checkpoint",
+                         missing=f"no trained decoder here (expected {DECODER_FILE} written by `mvdeepsdf train-decoder`)")
     try:
         config = DecoderConfig.from_dict(payload["config"])
         decoder = DeepSDFDecoder(config)

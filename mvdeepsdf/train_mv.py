@@ -159,10 +159,7 @@ def _mse(model: torch.nn.Module, batch: SetBatch, device: torch.device) -> torch
 def load_mv_model(run_dir: Location, device: str | torch.device = "cpu") -> MVDeepSDF:
     """The trained set network of a run folder (local or ``s3://``), in eval mode."""
     path = open_storage(run_dir).member(MODEL_FILE)
-    try:
-        payload = load_torch(run_dir, MODEL_FILE, "MV-DeepSDF model")
-    except FileNotFoundError:
-        raise RunError(f"{path}: no trained MV-DeepSDF model (written by `mvdeepsdf train`)") from None
+    payload = load_torch(run_dir, MODEL_FILE, "MV-DeepSDF model", missing="no trained MV-DeepSDF model (written by `mvdeepsdf train`)")
     try:
         model = MVDeepSDF(MVNetConfig(**payload["net"]))
         model.load_state_dict(payload["state_dict"])

@@ -95,6 +95,8 @@ def _run_with_progress(label: str, total: int, run):
 ExecutorOpt = Annotated[str, typer.Option("--executor", help="Where instances are processed: local (this machine) or ray (a Ray cluster).")]
 RayAddressOpt = Annotated[Optional[str], typer.Option("--ray-address", help="Address of a running Ray cluster (auto, HOST:6379, ray://HOST:10001); default: start Ray here with --workers CPUs.")]
 WorkersOpt = Annotated[int, typer.Option(help="Worker processes (--executor ray without --ray-address: CPUs of the Ray runtime started here).")]
+OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Delete the output folder first.")]
+VerboseOpt = Annotated[bool, typer.Option("--verbose", "-v")]
 ShardInstancesOpt = Annotated[Optional[int], typer.Option("--shard-instances", help="Each task processes this many consecutive instances and writes their shard itself (workers must reach --out); default: tasks return rows and this process writes the shards.")]
 MeshesOpt = Annotated[str, typer.Option("--meshes", help="ShapeNet root/synset folder, mesh folder, mesh file, or procedural:N[:SEED].")]
 ForwardOpt = Annotated[Optional[str], typer.Option(help="Source axis pointing to the vehicle front (+x -x +y -y +z -z); ShapeNet: -z.")]
@@ -125,8 +127,8 @@ def render(
     real_length: RealLengthOpt = 4.5,
     max_rows: Annotated[int, typer.Option(help="Roll over to a new shard after this many sweeps.")] = 1200,
     shard_instances: ShardInstancesOpt = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete the output folder first.")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    overwrite: OverwriteOpt = False,
+    verbose: VerboseOpt = False,
 ) -> None:
     """Render LiDAR sweeps of vehicles into Parquet shards (resumes an interrupted run)."""
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -182,8 +184,8 @@ def sdf(
     real_length: RealLengthOpt = 4.5,
     max_rows: Annotated[int, typer.Option(help="Roll over to a new shard after this many meshes.")] = 64,
     shard_instances: ShardInstancesOpt = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete the output folder first.")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    overwrite: OverwriteOpt = False,
+    verbose: VerboseOpt = False,
 ) -> None:
     """Write DeepSDF training samples (points and signed distances) of normalised meshes (resumes)."""
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -235,8 +237,8 @@ def extract(
     ray_address: RayAddressOpt = None,
     max_rows: Annotated[int, typer.Option(help="Roll over to a new shard after this many sweeps.")] = 1200,
     shard_instances: ShardInstancesOpt = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete the output folder first.")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    overwrite: OverwriteOpt = False,
+    verbose: VerboseOpt = False,
 ) -> None:
     """Extract real sweep sets of labelled vehicles from LiDAR scans into sweep shards (resumes)."""
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
