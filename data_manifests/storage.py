@@ -55,6 +55,7 @@ __all__ = [
     "parquet_file",
     "read_bytes",
     "write_bytes_atomic",
+    "is_file_location",
     "s3_filesystem",
 ]
 
@@ -460,6 +461,17 @@ def read_bytes(location: Location) -> bytes:
         return Path(location).read_bytes()
     store, name = split_member(location)
     return store.read_bytes(name)
+
+
+def is_file_location(location: Location) -> bool:
+    """Whether ``location`` (local path or URL) names a file / an S3 object, not a folder, a prefix or nothing."""
+    if not is_url(location):
+        return Path(location).is_file()
+    try:
+        store, name = split_member(location)
+    except StorageError:  # a bare bucket
+        return False
+    return store.is_file(name)
 
 
 def write_bytes_atomic(location: Location, data: bytes) -> None:

@@ -39,7 +39,7 @@ import numpy as np
 
 from data_manifests.manifest import config_hash
 from data_manifests.schemas import KIND_KEY, LATENT_KINDS
-from data_manifests.storage import Location, Storage, StorageError, open_storage, read_table, split_member
+from data_manifests.storage import Location, Storage, StorageError, is_file_location, open_storage, read_table
 
 from mvdeepsdf.meshing import MESH_FORMATS, MeshingConfig, decoder_sdf, extract_mesh, extract_mesh_dense, write_mesh
 from mvdeepsdf.runs import load_decoder, resolve_device
@@ -140,15 +140,6 @@ class MeshRecord:
     """The mesh (or its absence) was kept from an earlier job with the same ``input_hash``, not made again."""
 
 
-def _is_file(location: Location) -> bool:
-    """Whether ``location`` is a file (an S3 object), not a folder (prefix) or nothing."""
-    try:
-        store, name = split_member(location)
-    except StorageError:  # a bare bucket
-        return False
-    return bool(name) and store.is_file(name)
-
-
 def read_latent_rows(path: Location) -> list[LatentRow]:
     """Rows of a latents shard file or of a latents folder (``manifest.json`` + shards); either a
     local path or an ``s3://`` URL.
@@ -166,7 +157,7 @@ def read_latent_rows(path: Location) -> list[LatentRow]:
     try:
         folder = open_storage(path)
         p = folder.location
-        is_file = _is_file(p)
+        is_file = is_file_location(p)
         is_folder = not is_file and folder.exists()
     except StorageError as exc:
         raise MeshJobError(f"{p}: {exc}") from None

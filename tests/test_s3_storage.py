@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from data_manifests import Manifest, StorageError, open_storage, validate_dataset
-from data_manifests.storage import LocalStorage, ObjectStorage, read_bytes, read_table, write_bytes_atomic
+from data_manifests.storage import LocalStorage, ObjectStorage, is_file_location, read_bytes, read_table, write_bytes_atomic
 from pcgen.cli import app as pcgen_app
 from pcgen.job import render_dataset
 from pcgen.lidar import load_preset
@@ -49,6 +49,7 @@ def test_object_storage_members(s3):
     assert store.child("sub").list() == ["c.parquet"] and read_bytes(f"{s3}/unit/sub/c.parquet") == b"y"
     write_bytes_atomic(f"{s3}/unit/sub/d/e.pt", b"z")
     assert store.child("sub").read_bytes("d/e.pt") == b"z"
+    assert is_file_location(f"{s3}/unit/a.json") and not is_file_location(f"{s3}/unit/sub") and not is_file_location(s3)
     store.remove("b.parquet")
     store.remove("nope")  # missing: no error
     assert store.list() == ["a.json"]
@@ -69,6 +70,7 @@ def test_local_storage_tree_members(tmp_path):
     assert store.is_dir("sub") and store.child("sub").list_tree() == ["deeper/c.bin"]
     write_bytes_atomic(tmp_path / "unit" / "x" / "y.pt", b"z")
     assert read_bytes(tmp_path / "unit" / "x" / "y.pt") == b"z" and not list((tmp_path / "unit" / "x").glob(".*"))
+    assert is_file_location(tmp_path / "unit" / "a.json") and not is_file_location(tmp_path / "unit" / "sub")
 
 
 def test_render_and_validate_on_s3_match_local_and_resume(s3, tmp_path):
