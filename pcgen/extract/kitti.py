@@ -28,6 +28,7 @@ the file in messages).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -260,6 +261,13 @@ def _read_lines(path: Path | str, root: str | Path | None, data: bytes | None) -
         raise ExtractError(f"{where(path, root=root)}: cannot read labels: {exc}") from None
 
 
+def _label_fields(path: Path | str, root: str | Path | None, data: bytes | None) -> Iterator[tuple[int, list[str]]]:
+    """(1-based line number, whitespace-split fields) of every non-blank line of a label file."""
+    for line_no, text in enumerate(_read_lines(path, root, data), start=1):
+        if fields := text.split():
+            yield line_no, fields
+
+
 def read_object_labels(
     path: str | Path, root: str | Path | None = None, data: bytes | None = None
 ) -> tuple[list[ObjectLabel], list[LabelProblem]]:
@@ -272,10 +280,7 @@ def read_object_labels(
     """
     path = as_location(path)
     labels, problems = [], []
-    for line_no, text in enumerate(_read_lines(path, root, data), start=1):
-        f = text.split()
-        if not f:
-            continue
+    for line_no, f in _label_fields(path, root, data):
         kind = f[0]
         try:
             if len(f) not in (OBJECT_FIELDS, OBJECT_FIELDS + 1):
@@ -311,10 +316,7 @@ def read_tracking_labels(
     """
     path = as_location(path)
     labels, problems = [], []
-    for line_no, text in enumerate(_read_lines(path, root, data), start=1):
-        f = text.split()
-        if not f:
-            continue
+    for line_no, f in _label_fields(path, root, data):
         kind = f[2] if len(f) > 2 else None
         track: int | None = None
         try:
