@@ -16,7 +16,8 @@ empty. A row with no surface on the grid writes no mesh file and is listed with 
 Resume: every record carries ``input_hash``, the hash of everything its mesh depends on (decoder
 id, meshing settings, dense, format, the row's key and latent; not the device or the decoder
 chunk). While the job runs, ``meshing.partial.json`` lists the records done so far (rewritten
-atomically after each mesh, removed once ``meshing.json`` is written). A later job over the same
+atomically after each mesh, or after every 1 % of them in a job of more than 100, and removed once
+``meshing.json`` is written; a mesh made but not yet recorded is simply made again). A later job over the same
 folder keeps (``kept``) every row whose record from ``meshing.json`` or ``meshing.partial.json``
 has the same ``input_hash`` and whose mesh file is still there, and meshes the others; a record of
 a file this job re-makes is dropped before the file is touched, so a record never describes a file
@@ -56,6 +57,8 @@ REPORT_NAME = "meshing.json"
 """The job's record, written beside the meshes."""
 PARTIAL_NAME = "meshing.partial.json"
 """The records of a job still running (or interrupted): what a resumed job may keep."""
+_PARTIAL_SAVES = 100
+"""About how often a job rewrites its partial record (after every mesh when it makes fewer)."""
 
 
 class MeshJobError(ValueError):
@@ -311,6 +314,8 @@ def mesh_latents(
     if keep:
         log.info("%s: keeping %d of %d meshes from an earlier job with the same inputs", out, len(keep), len(rows))
     save_partial()
+    save_every = max(1, len(remake) // _PARTIAL_SAVES)  # the record is O(meshes): rewrite it ~100 times, not per mesh
+    unsaved = 0
     store.remove(REPORT_NAME)
     extract = extract_mesh_dense if config.dense else extract_mesh
     records: list[MeshRecord] = []
@@ -340,7 +345,10 @@ def mesh_latents(
                 )
             )
             done[h] = records[-1]
-            save_partial()
+            unsaved += 1
+            if unsaved >= save_every:
+                save_partial()
+                unsaved = 0
         if progress is not None:
             progress(n_done, len(rows), name)
 
