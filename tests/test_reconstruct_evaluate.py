@@ -114,7 +114,7 @@ def test_synthetic_tables_and_best_single(sphere_methods, tmp_path):
     assert "| method | CD mean | CD median | n |" in md
     for title in ("MV-DeepSDF", "Mean of the sweep latents", "DeepSDF (best single sweep)"):
         assert f"| {title} |" in md
-    assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == ["a.png"]
+    assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == ["a.png", "overview.png"]
     assert (tmp_path / "figures" / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -236,7 +236,8 @@ def test_reconstruct_fits_latents_on_the_way(stack, tmp_path):
                    gt_meshes=stack / "gt", sweeps=stack / "sweeps")
     assert [m.method for m in res.methods] == [m.name for m in result.methods]
     assert all(m.n >= 1 and np.isfinite(m.mean) for m in res.methods)
-    assert len(list((tmp_path / "eval" / "figures").glob("*.png"))) == 1
+    assert len([p for p in (tmp_path / "eval" / "figures").glob("*.png") if p.name != "overview.png"]) == 1
+    assert (tmp_path / "eval" / "figures" / "overview.png").is_file()
 
 
 def test_cli_round_trip(stack, tmp_path):
@@ -324,4 +325,5 @@ def test_extracted_log_is_reconstructed_and_scored_in_the_wild(stack, extracted,
         saved = np.load(extracted / "ground_truth" / f"{v.instance_id}.npy")
         mine = statistical_outlier_removal(np.concatenate([s.points for s in v.sweeps]).astype(np.float64))
         np.testing.assert_allclose(np.sort(saved, axis=0), np.sort(mine, axis=0).astype(np.float32), atol=1e-6)
-    assert len(list((ev / "figures").glob("*.png"))) == 1
+    assert len([p for p in (ev / "figures").glob("*.png") if p.name != "overview.png"]) == 1
+    assert (ev / "figures" / "overview.png").is_file()

@@ -169,7 +169,10 @@ def test_reconstruct_and_evaluate_on_s3_match_local(s3, inputs, tmp_path):
         assert read_bytes(f"{ev}/{name}") == (here_ev / name).read_bytes(), name
     assert [row["method"] for row in _csv(here_ev / "results.csv")] == methods + ["single"]
     figures = open_storage(f"{ev}/figures")
-    assert figures.list() == sorted(p.name for p in (here_ev / "figures").iterdir()) and len(figures.list()) == 1
+    assert figures.list() == sorted(p.name for p in (here_ev / "figures").iterdir()) and len(figures.list()) == 2
+    assert "overview.png" in figures.list()
+    for name in figures.list():  # the same inputs give the same figure bytes
+        assert figures.read_bytes(name) == (here_ev / "figures" / name).read_bytes(), name
     assert figures.read_bytes(figures.list()[0])[:8] == b"\x89PNG\r\n\x1a\n"
     store, here_store = open_storage(rec), open_storage(here_rec)
     assert [n for n in store.list_tree() if not n.endswith(".json")] == [n for n in here_store.list_tree() if not n.endswith(".json")]

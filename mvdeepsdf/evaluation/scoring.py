@@ -26,8 +26,11 @@ Each method folder is a meshes folder written by ``mvdeepsdf mesh`` / ``reconstr
 Ground-truth meshes: a folder of normalised ``<instance_id>.ply`` (``pcgen meshes export``).
 
 Output in ``out``: ``results.csv`` (one row per method), ``results.md`` (the paper's table),
-``per_vehicle.csv``, ``evaluation.json`` (config and inputs) and ``figures/<instance_id>.png``
-(sweeps, each method's mesh, the ground truth), all written atomically.
+``per_vehicle.csv``, ``evaluation.json`` (config and inputs), ``figures/<instance_id>.png`` for the
+first ``figures`` vehicles (a grid: rows = the input sweeps, each method's best mesh with its score,
+the ground truth; columns = a side and a top view) and ``figures/overview.png`` (every vehicle: the
+main method, ``mvdeepsdf`` or else the last, over the ground truth; :mod:`mvdeepsdf.evaluation.figures`),
+all written atomically.
 
 Every input folder (method meshes, ground-truth meshes, sweeps) and ``out`` may be a local folder
 or an ``s3://`` prefix (:mod:`data_manifests.storage`).
@@ -54,6 +57,7 @@ from data_manifests.storage import Location, Storage, StorageError, open_storage
 from mvdeepsdf import __version__
 from mvdeepsdf.meshing.extract import read_mesh
 from mvdeepsdf.meshing.job import REPORT_NAME
+from mvdeepsdf.evaluation import figures as report_figures
 from mvdeepsdf.evaluation.metrics import (
     CHAMFER_POINTS,
     RECALL_THRESHOLD,
@@ -123,9 +127,10 @@ class EvalConfig:
     sor_std_ratio: float = 2.0
     """``wild``: a point is an outlier when its mean neighbour distance exceeds mean + ratio * std."""
     figures: int = 8
-    """Vehicles with a figure (the first ones, in evaluation order); 0: none."""
+    """Vehicles with a grid figure (the first ones, in evaluation order); > 0 also writes
+    ``figures/overview.png`` of every vehicle; 0: no figures."""
     figure_points: int = 4000
-    """Points drawn per panel of a figure."""
+    """Points drawn per panel of a figure (and kept per vehicle for the overview)."""
     instances: tuple[str, ...] = ()
     """Evaluate only these instance ids (empty: all)."""
     unit_sphere: bool = False
@@ -213,7 +218,7 @@ class EvalResult:
     instances: list[str] = field(default_factory=list)
     """The vehicles all methods were compared on."""
     files: dict[str, Path | str] = field(default_factory=dict)
-    """``results_csv``, ``results_md``, ``per_vehicle_csv``, ``report`` and ``figures`` paths (or URLs)."""
+    """``results_csv``, ``results_md``, ``per_vehicle_csv``, ``report``, ``figures`` and ``overview`` paths (or URLs)."""
 
 
 # -- inputs ----------------------------------------------------------------------------------------
@@ -406,6 +411,9 @@ def evaluate(
         out_dir.make()
         draw = set(common[: config.figures])
         panels: dict[str, dict[str, Any]] = {}
+        main = report_figures.main_method([m.name for m in listed])
+        overview: list[report_figures.OverviewCell] = []
+        fp = config.figure_points
         for n_done, iid in enumerate(common, start=1):
             gt_mesh = load_mesh(_gt_mesh_path(gt, iid)) if config.protocol == "synthetic" or config.unit_sphere else None
             scale = 1.03 * float(np.linalg.norm(gt_mesh[0], axis=1).max()) if config.unit_sphere else 1.0
@@ -414,8 +422,9 @@ def evaluate(
             else:
                 raw = np.concatenate(stacked[iid]).astype(np.float64)
                 gt_points = statistical_outlier_removal(raw, k=config.sor_k, std_ratio=config.sor_std_ratio) / scale
-            if iid in draw:
-                panels[iid] = {"gt": gt_points, "sweeps": stacked.get(iid), "methods": {}}
+            if iid in draw:  # subsampled now: only what is drawn is kept
+                panels[iid] = {"gt": report_figures.subsample(gt_points, fp), "methods": {},
+                               "sweeps": [np.asarray(p, dtype=np.float64) / scale for p in stacked.get(iid) or []]}
             for m in listed:
                 scores, clouds = [], {}
                 for k, path in m.meshes[iid]:
@@ -426,7 +435,12 @@ def evaluate(
                 k, value, rec = best_single(scores)
                 result.vehicles.append(VehicleScore(m.name, iid, value, rec, k, len(scores)))
                 if iid in draw:
-                    panels[iid]["methods"][m.name] = (clouds[k], value, rec, k)
+                    panels[iid]["methods"][m.name] = (report_figures.subsample(clouds[k], fp), value, rec, k)
+                if m.name == main and config.figures > 0:
+                    overview.append(report_figures.OverviewCell(
+                        iid, report_figures.subsample(clouds[k], fp).astype(np.float32),
+                        report_figures.subsample(gt_points, fp).astype(np.float32),
+                        SCALE * value, None if rec is None else 100.0 * rec, k))
             log.info("evaluated %d / %d: %s", n_done, len(common), iid)
 
         for m in listed:
@@ -438,7 +452,7 @@ def evaluate(
                 recall=recall, missing=sum(i not in m.meshes for i in have_gt), per_sweep=m.per_sweep,
             ))
 
-        result.files = _write(result, out_dir, config, listed, panels, gt_meshes, sweeps)
+        result.files = _write(result, out_dir, config, listed, panels, gt_meshes, sweeps, (main, overview))
         return result
 
 
@@ -485,7 +499,8 @@ def results_markdown(result: EvalResult, config: EvalConfig | None = None) -> st
 
 
 def _write(result: EvalResult, out: Storage, config: EvalConfig, listed: list[MethodMeshes], panels: dict[str, dict[str, Any]],
-           gt_meshes: Location | None, sweeps: Location | None) -> dict[str, Path | str]:
+           gt_meshes: Location | None, sweeps: Location | None,
+           overview: tuple[str, list[report_figures.OverviewCell]] | None = None) -> dict[str, Path | str]:
     files: dict[str, Path | str] = {}
     wild = result.protocol == "wild"
     units = "unit_sphere" if config.unit_sphere else "canonical"
@@ -512,7 +527,19 @@ def _write(result: EvalResult, out: Storage, config: EvalConfig, listed: list[Me
         files["figures"] = out.member("figures")
         for iid, panel in panels.items():
             name = f"figures/{iid.replace('/', '__')}.png"
-            out.write_atomic(name, _figure(iid, panel, [m.name for m in listed], config))
+            rows = [report_figures.MethodCloud(METHOD_TITLES.get(m.name, m.name), points, SCALE * value,
+                                               None if rec is None else 100.0 * rec, k)
+                    for m in listed for points, value, rec, k in [panel["methods"][m.name]]]
+            out.write_atomic(name, report_figures.vehicle_figure(iid, panel["gt"], rows, panel["sweeps"],
+                                                                 protocol=config.protocol, max_points=config.figure_points))
+    if overview is not None and overview[1]:
+        main, cells = overview
+        if "overview" in {iid.replace("/", "__") for iid in panels}:  # the page wins
+            log.warning("figures/overview.png is the overview page, not the figure of the vehicle 'overview'")
+        files["figures"] = out.member("figures")
+        files["overview"] = out.member("figures/overview.png")
+        out.write_atomic("figures/overview.png", report_figures.overview_figure(
+            cells, METHOD_TITLES.get(main, main), protocol=config.protocol))
     files["report"] = out.member("evaluation.json")
     write_json_atomic(files["report"], {
         "created_by": f"mvdeepsdf {__version__} evaluate",
@@ -525,48 +552,3 @@ def _write(result: EvalResult, out: Storage, config: EvalConfig, listed: list[Me
     })
     log.info("wrote %s", ", ".join(str(p) for p in files.values()))
     return files
-
-
-def _figure(instance_id: str, panel: dict[str, Any], names: list[str], config: EvalConfig) -> bytes:
-    """PNG bytes of one row of 3D scatter panels: the sweeps, each method's (best) mesh, the ground truth."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rng = np.random.default_rng(0)
-
-    def sub(p: np.ndarray) -> np.ndarray:
-        return p if len(p) <= config.figure_points else p[rng.choice(len(p), config.figure_points, replace=False)]
-
-    cols = [("sweeps", None)] if panel["sweeps"] else []
-    cols += [(n, panel["methods"][n]) for n in names] + [("ground truth", None)]
-    lim = 1.05 * float(np.abs(panel["gt"]).max())  # every panel on the ground truth's scale
-    fig = plt.figure(figsize=(2.6 * len(cols), 2.9))
-    for c, (title, data) in enumerate(cols):
-        ax = fig.add_subplot(1, len(cols), c + 1, projection="3d")
-        if title == "sweeps":
-            for k, pts in enumerate(panel["sweeps"]):
-                p = sub(np.asarray(pts))
-                ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=0.6, color=plt.cm.tab10(k % 10), depthshade=False)
-            ax.set_title(f"{len(panel['sweeps'])} sweeps", fontsize=9)
-        else:
-            p = sub(panel["gt"] if data is None else data[0])
-            ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=0.4, c=p[:, 2], cmap="viridis", depthshade=False)
-            if data is None:
-                ax.set_title("ground truth" + (" (stacked sweeps)" if config.protocol == "wild" else ""), fontsize=9)
-            else:
-                _, value, rec, k = data
-                label = METHOD_TITLES.get(title, title) + ("" if k is None else f" [sweep {k}]")
-                metric = ("ACD" if config.protocol == "wild" else "CD") + f" {SCALE * value:.2f}"
-                ax.set_title(f"{label}\n{metric}" + ("" if rec is None else f", recall {100 * rec:.1f} %"), fontsize=8)
-        ax.set_xlim(-lim, lim), ax.set_ylim(-lim, lim), ax.set_zlim(-lim, lim)
-        ax.set_box_aspect((1, 1, 1))
-        ax.view_init(elev=20, azim=-60)
-        ax.set_axis_off()
-    fig.suptitle(instance_id, fontsize=10, y=0.99)
-    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.8, wspace=0)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90)
-    plt.close(fig)
-    return buf.getvalue()
