@@ -44,15 +44,21 @@ def demo(
 @app.command()
 def run(
     out: Annotated[Path, typer.Option("--out", help="Run folder: every stage's outputs, pipeline.json, report/.")],
-    preset: Annotated[str, typer.Option(help="Pipeline preset: ci (minutes on 2 cores), cpu (1-2 hours), paper (GPU).")] = "ci",
-    until: Annotated[Optional[str], typer.Option(help="Stop after this stage (split, render, meshes, sdf, decoder, latents, train_mv, reconstruct, evaluate, report).")] = None,
+    preset: Annotated[str, typer.Option(help="Pipeline preset: ci (minutes on 2 cores), cpu (1-2 hours), apollo (real CAD cars, about 2 hours), paper (GPU).")] = "ci",
+    until: Annotated[Optional[str], typer.Option(help="Stop after this stage (split, render, meshes, sdf, decoder, latents, train_mv, reconstruct, evaluate, studies, real, report).")] = None,
     dataset: Annotated[Optional[str], typer.Option(help="Dataset definition (name or .toml) instead of the preset's.")] = None,
     device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda (default: the preset's).")] = None,
     workers: Annotated[Optional[int], typer.Option(min=1, help="Worker processes of the render and SDF jobs (default: the preset's).")] = None,
     threads: Annotated[Optional[int], typer.Option(min=0, help="torch CPU threads, 0: torch's default (default: the preset's).")] = None,
     train_processes: Annotated[Optional[int], typer.Option(min=1, help="Train the decoder and MV-DeepSDF on this many local processes under torchrun (gloo on CPU, nccl on CUDA; default: the preset's, 1).")] = None,
+    real: Annotated[Optional[str], typer.Option(help="Root of labelled real scans (as for pcgen extract): the real stage reconstructs its vehicles with the run's models and writes report/results_real.csv.")] = None,
+    real_format: Annotated[Optional[str], typer.Option(help="Layout of --real: kitti-tracking (default), kitti-object or tracks.")] = None,
+    real_categories: Annotated[Optional[str], typer.Option(help="Comma-separated box categories of --real taken as vehicles (default Car,Van).")] = None,
+    real_sweeps: Annotated[Optional[int], typer.Option(min=0, help="Sweeps per real vehicle the methods read (default 6, the paper's; 0: all).")] = None,
+    real_sweep_rule: Annotated[Optional[str], typer.Option(help="How a longer track's sweeps are chosen: spread (evenly over the track, default) or densest.")] = None,
 ) -> None:
-    """Run the whole pipeline (split, render, meshes, SDF, decoder, latents, MV-DeepSDF, reconstruct, evaluate, report).
+    """Run the whole pipeline (split, render, meshes, SDF, decoder, latents, MV-DeepSDF, reconstruct, evaluate, studies,
+    real vehicles with --real, report).
 
     A stage whose outputs exist for the same config is skipped; a failed stage is named. Exit code 0: every
     stage done; 1: a stage failed after earlier stages were done (kept; running again resumes); 2: nothing
@@ -67,7 +73,9 @@ def run(
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("pipelines").setLevel(logging.INFO)
-    overrides = {"dataset": dataset, "device": device, "workers": workers, "threads": threads, "train_processes": train_processes}
+    overrides = {"dataset": dataset, "device": device, "workers": workers, "threads": threads, "train_processes": train_processes,
+                 "real": real, "real_format": real_format, "real_sweeps": real_sweeps, "real_sweep_rule": real_sweep_rule,
+                 "real_categories": None if real_categories is None else tuple(c.strip() for c in real_categories.split(",") if c.strip())}
     try:
         config = pipeline_preset(preset, **{k: v for k, v in overrides.items() if v is not None})
     except ValueError as exc:

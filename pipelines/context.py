@@ -41,6 +41,8 @@ __all__ = [
     "eval_config",
     "progress_step",
     "count_logger",
+    "METHOD_ORDER",
+    "mv_methods",
 ]
 
 log = logging.getLogger(__name__)
@@ -91,6 +93,20 @@ class RunContext:
         splits = self.splits()
         items = resolve_meshes(self.definition.meshes)
         return [it for it in items if split is None or splits[it.instance_id] == split]
+
+
+METHOD_ORDER = ("deepsdf_best_single", "deepsdf_stacked", "mean_latent")
+"""Baseline rows of the results, before the MV-DeepSDF methods (in :func:`mv_methods` order)."""
+
+
+def mv_methods(config: PipelineConfig) -> dict[str, dict[str, str]]:
+    """Method name -> {variant, sweeps, latents} of every MV-DeepSDF model the run trains."""
+    methods = {"mvdeepsdf": {"variant": "full", "sweeps": "waymo", "latents": "sweep"}}
+    if config.vdc:
+        methods["mvdeepsdf_vdc"] = {"variant": "full", "sweeps": "vdc", "latents": "vdc_sweep"}
+    for v in config.ablations:
+        methods[f"mvdeepsdf_{v}"] = {"variant": v, "sweeps": "waymo", "latents": "sweep"}
+    return methods
 
 
 def render_config(definition: DatasetDefinition, lidar: str | None = None) -> RenderConfig:

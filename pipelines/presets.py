@@ -15,7 +15,7 @@ from data_manifests.config_fields import check_fields, config_from_dict, config_
 
 __all__ = ["PipelineConfig", "PIPELINE_PRESETS", "pipeline_preset"]
 
-_TUPLE_FIELDS = ("ablations", "study_sweep_counts", "study_points")
+_TUPLE_FIELDS = ("ablations", "study_sweep_counts", "study_points", "real_categories")
 """The tuple fields of :class:`PipelineConfig` (lists in its JSON)."""
 
 @dataclass(frozen=True)
@@ -30,6 +30,10 @@ class PipelineConfig:
     """Also render virtual-depth-camera sweeps and train the ``mvdeepsdf_vdc`` model on them."""
     sdf_samples: int = 250_000
     """SDF samples per training mesh (DeepSDF's reference: about 500k)."""
+    sdf_sign_check: float | None = None
+    """Check each training mesh's SDF signs against a voxel flood fill (:mod:`pcgen.sdf.sign_check`) and leave
+    out of the decoder's training the meshes where more than this share of the compared samples disagree
+    (recorded in the SDF folder's failures); None: no check (watertight sources: the procedural vehicles)."""
     decoder_preset: str = "cpu"
     """Training preset of ``mvdeepsdf.decoder.train.TRAIN_PRESETS`` (decoder architecture and schedule)."""
     decoder_epochs: int | None = None
@@ -69,6 +73,18 @@ class PipelineConfig:
     """Points sampled on each mesh for the Chamfer distance (the paper: 30,000)."""
     figures: int = 4
     """Test vehicles drawn in DIR/report/figures (sweeps, every method's mesh, the ground truth)."""
+    real: str | None = None
+    """Root of labelled real scans (``pcgen extract``'s ROOT) for the ``real`` stage (:mod:`pipelines.real`): its
+    vehicles reconstructed by every method with the run's models and scored in the wild; None: no such stage."""
+    real_format: str = "kitti-tracking"
+    """Layout of :attr:`real`: ``kitti-tracking``, ``kitti-object`` or ``tracks`` (docs/real-data.md)."""
+    real_categories: tuple[str, ...] = ("Car", "Van")
+    """Box categories of :attr:`real` taken as vehicles."""
+    real_sweeps: int = 6
+    """Sweeps per real vehicle the methods read (the paper: 6); 0: all of the track's sweeps."""
+    real_sweep_rule: str = "spread"
+    """How a longer track's sweeps are chosen (``mvdeepsdf.data.subsets.choose_sweeps``): ``spread`` (evenly over
+    the track) or ``densest`` (the most points)."""
     workers: int = 2
     """Worker processes of the render and SDF jobs."""
     threads: int = 0
@@ -98,6 +114,19 @@ class PipelineConfig:
             values = getattr(self, name)
             if isinstance(values, (str, int)) or any(int(v) != v or v < 1 for v in values):
                 raise ValueError(f"{name} must be a tuple of positive integers, got {values!r}")
+        if self.sdf_sign_check is not None and not 0.0 <= self.sdf_sign_check <= 1.0:
+            raise ValueError(f"sdf_sign_check must be in [0, 1] or None, got {self.sdf_sign_check}")
+        from mvdeepsdf.data.subsets import SWEEP_RULES
+        from pcgen.extract.config import FORMATS
+
+        if self.real_format not in FORMATS:
+            raise ValueError(f"real_format {self.real_format!r}: choose among {list(FORMATS)}")
+        if self.real_sweep_rule not in SWEEP_RULES:
+            raise ValueError(f"real_sweep_rule {self.real_sweep_rule!r}: choose among {list(SWEEP_RULES)}")
+        if self.real_sweeps < 0:
+            raise ValueError(f"real_sweeps must be >= 0 (0: all), got {self.real_sweeps}")
+        if isinstance(self.real_categories, str) or not self.real_categories:
+            raise ValueError(f"real_categories must be a non-empty tuple of names, got {self.real_categories!r}")
         if self.threads < 0 or self.figures < 0:
             raise ValueError(f"threads and figures must be >= 0, got {self.threads}, {self.figures}")
 
@@ -126,6 +155,16 @@ PIPELINE_PRESETS: dict[str, PipelineConfig] = {
         name="cpu", dataset="procedural_cpu", sdf_samples=100_000, decoder_preset="cpu",
         mv_epochs=40, mv_lr=3e-4, mv_feature_size=512, mv_first_width=128, mv_points=256, mv_head_init="mean_latent",
         mesh_resolution=128,
+        chamfer_points=30_000, threads=1,
+    ),
+    # Real shapes: the cpu preset's models on the 79 ApolloCar3D CAD cars (63 train, 16 test). These meshes are
+    # open, so the SDF signs of each training car are checked by a flood fill and the cars that fail it (5 of 79
+    # at 1 %) are left out of the decoder's training. Fewer decoder epochs (63 shapes, 16 steps an epoch) and
+    # no studies keep it near two hours on 2 cores.
+    "apollo": PipelineConfig(
+        name="apollo", dataset="apollo_cars", sdf_samples=100_000, sdf_sign_check=0.01, decoder_preset="cpu",
+        decoder_epochs=600, mv_epochs=40, mv_lr=3e-4, mv_feature_size=512, mv_first_width=128, mv_points=256,
+        mv_head_init="mean_latent", study_sweep_counts=(), study_points=(), mesh_resolution=128,
         chamfer_points=30_000, threads=1,
     ),
     # The reference sizes (a GPU job).

@@ -18,6 +18,7 @@ Folders::
     DIR/mv/<method>/              MV-DeepSDF runs: mvdeepsdf, mvdeepsdf_vdc, mvdeepsdf_<ablation>
     DIR/reconstruct/, DIR/evaluate/, DIR/report/
     DIR/studies/                  the sweeps-per-vehicle and points-per-sweep studies (:mod:`pipelines.studies`)
+    DIR/real/                     real vehicles (``--real ROOT``) reconstructed and scored in the wild (:mod:`pipelines.real`)
     DIR/stages/<stage>.json       the stamps (config hash, status, seconds, summary)
 """
 
@@ -33,12 +34,14 @@ from typing import Any
 
 from data_manifests import DatasetError, Manifest, assign_split, open_dataset, write_bytes_atomic, write_json_atomic
 from pipelines.context import (
+    METHOD_ORDER,
     SPLIT_FILE,
     RunContext,
     StageError,
     count_logger,
     eval_config,
     fitting_protocol,
+    mv_methods,
     progress_step,
     render_configs,
 )
@@ -96,16 +99,6 @@ def _files(*paths: Path) -> None:
     for p in paths:
         if not p.is_file():
             raise StageError(f"{p} is missing")
-
-
-def mv_methods(config: PipelineConfig) -> dict[str, dict[str, str]]:
-    """Method name -> {variant, sweeps, latents} of every MV-DeepSDF model the run trains."""
-    methods = {"mvdeepsdf": {"variant": "full", "sweeps": "waymo", "latents": "sweep"}}
-    if config.vdc:
-        methods["mvdeepsdf_vdc"] = {"variant": "full", "sweeps": "vdc", "latents": "vdc_sweep"}
-    for v in config.ablations:
-        methods[f"mvdeepsdf_{v}"] = {"variant": v, "sweeps": "waymo", "latents": "sweep"}
-    return methods
 
 
 # -- split ----------------------------------------------------------------------------------------
@@ -182,9 +175,15 @@ def _meshes_check(ctx: RunContext) -> None:
 
 # -- SDF samples ----------------------------------------------------------------------------------
 def _sdf_job_config(ctx: RunContext):
-    from pcgen.sdf import SamplingConfig, SdfConfig
+    from pcgen.sdf import SamplingConfig, SdfConfig, SignCheckConfig
 
-    return SdfConfig(sampling=SamplingConfig(num_samples=ctx.config.sdf_samples), seed=ctx.config.seed)
+    limit = ctx.config.sdf_sign_check
+    return SdfConfig(sampling=SamplingConfig(num_samples=ctx.config.sdf_samples), seed=ctx.config.seed,
+                     sign_check=None if limit is None else SignCheckConfig(max_disagreement=limit))
+
+
+SIGN_CHECK_REASON = ": sign check: "
+"""How the SDF job's failure reason for a mesh refused by the sign check reads (``<source>: sign check: ...``)."""
 
 
 def _sdf_run(ctx: RunContext) -> dict[str, Any]:
@@ -199,9 +198,18 @@ def _sdf_run(ctx: RunContext) -> dict[str, Any]:
 
     s = sdf_dataset(items, _sdf_job_config(ctx), ctx.path("sdf"), workers=ctx.config.workers, splits=ctx.splits(),
                     on_progress=progress)
-    if s.failures:
-        raise StageError(f"{len(s.failures)} meshes failed, e.g. {s.failures[0]}")
-    return {"meshes": s.instances, "samples": s.samples, "inside_fraction": s.inside_fraction}
+    # A mesh whose signs cannot be trusted is left out of the decoder's training (the others train it); any
+    # other failure stops the stage.
+    refused = [f for f in s.failures if SIGN_CHECK_REASON in f["reason"]]
+    failed = [f for f in s.failures if SIGN_CHECK_REASON not in f["reason"]]
+    if failed:
+        raise StageError(f"{len(failed)} meshes failed, e.g. {failed[0]}")
+    for f in refused:
+        log.warning("sdf: %s left out of the decoder's training: %s", f["instance_id"], f["reason"])
+    if s.instances == 0:
+        raise StageError(f"every training mesh was refused by the sign check, e.g. {refused[0]['reason']}")
+    return {"meshes": s.instances, "samples": s.samples, "inside_fraction": s.inside_fraction,
+            "sign_check_refused": sorted(f["instance_id"] for f in refused)}
 
 
 def _sdf_check(ctx: RunContext) -> None:
@@ -347,10 +355,6 @@ def _mv_check(ctx: RunContext) -> None:
 
 
 # -- reconstruct, evaluate, report ----------------------------------------------------------------
-METHOD_ORDER = ("deepsdf_best_single", "deepsdf_stacked", "mean_latent")
-"""Baseline rows of the results, before the MV-DeepSDF methods (in :func:`mv_methods` order)."""
-
-
 def _reconstruct_job(ctx: RunContext):
     from mvdeepsdf.evaluation.reconstruction import ModelSpec, ReconstructConfig
 
@@ -445,6 +449,24 @@ def _studies_check(ctx: RunContext) -> None:
     check_studies(ctx)
 
 
+def _real_run(ctx: RunContext) -> dict[str, Any]:
+    from pipelines.real import run_real
+
+    return run_real(ctx)
+
+
+def _real_config(ctx: RunContext) -> dict[str, Any]:
+    from pipelines.real import real_config
+
+    return real_config(ctx)
+
+
+def _real_check(ctx: RunContext) -> None:
+    from pipelines.real import check_real
+
+    check_real(ctx)
+
+
 REPORT_FILES = ("results.csv", "results.md", "per_vehicle.csv")
 """Files of the evaluation copied into DIR/report/ (with ``figures/``)."""
 
@@ -472,7 +494,16 @@ def _report_run(ctx: RunContext) -> dict[str, Any]:
     studies = ctx.path("studies")
     if (studies / "studies.md").is_file():
         _copy(studies / "studies.csv", dst / "studies.csv")
-        study_lines += ["", "## Studies", "", studies.joinpath("studies.md").read_text().rstrip()]
+        study_md = studies.joinpath("studies.md").read_text().rstrip()
+        if study_md:
+            study_lines += ["", "## Studies", "", study_md]
+    real = ctx.path("real")
+    if (real / "results_real.md").is_file():
+        _copy(real / "results_real.csv", dst / "results_real.csv")
+        study_lines += ["", real.joinpath("results_real.md").read_text().rstrip()]
+        for figure in sorted(real.joinpath("evaluate", "figures").rglob("*")):
+            if figure.is_file():
+                _copy(figure, dst / "figures_real" / figure.relative_to(real / "evaluate" / "figures"))
     stamps = ctx.path("stages")
     times = []
     for name in STAGE_NAMES:
@@ -508,7 +539,8 @@ STAGES: tuple[Stage, ...] = (
           _evaluate_check, resumable=False),
     Stage("studies", "studies", ("render", "latents", "train_mv", "decoder", "meshes"), _studies_config, _studies_run,
           _studies_check),
-    Stage("report", "report", ("evaluate", "studies"), lambda ctx: {"files": list(REPORT_FILES)}, _report_run,
+    Stage("real", "real", ("decoder", "train_mv"), _real_config, _real_run, _real_check),
+    Stage("report", "report", ("evaluate", "studies", "real"), lambda ctx: {"files": list(REPORT_FILES)}, _report_run,
           _report_check, resumable=False),
 )
 """The stages, in the order they run (every stage comes after the stages it reads)."""

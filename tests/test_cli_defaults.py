@@ -215,6 +215,11 @@ PRESET_OVERRIDES: dict[tuple[str, str, str], tuple[type, str]] = {
     ("pipelines", "run", "device"): (PipelineConfig, "device"),
     ("pipelines", "run", "workers"): (PipelineConfig, "workers"),
     ("pipelines", "run", "threads"): (PipelineConfig, "threads"),
+    ("pipelines", "run", "real"): (PipelineConfig, "real"),
+    ("pipelines", "run", "real_format"): (PipelineConfig, "real_format"),
+    ("pipelines", "run", "real_categories"): (PipelineConfig, "real_categories"),
+    ("pipelines", "run", "real_sweeps"): (PipelineConfig, "real_sweeps"),
+    ("pipelines", "run", "real_sweep_rule"): (PipelineConfig, "real_sweep_rule"),
     ("pipelines", "run", "train_processes"): (PipelineConfig, "train_processes"),
 }
 """Options whose default None leaves the preset's (or a resumed run's) value: (config, field)."""

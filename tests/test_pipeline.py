@@ -107,7 +107,8 @@ def test_a_change_reruns_only_the_stages_it_touches(run, tmp_path):
     shutil.copytree(out, copy)
     changed = dataclasses.replace(config, mv_epochs=2)
     result = run_pipeline(changed, copy)
-    assert result.ran == ("train_mv", "reconstruct", "evaluate", "studies", "report")
+    # (real, a no-op without --real, reads the MV-DeepSDF models, so it runs again too)
+    assert result.ran == ("train_mv", "reconstruct", "evaluate", "studies", "real", "report")
     # Outputs that validate are kept; an incomplete one is redone.
     (copy / "report" / "results.md").unlink()
     assert run_pipeline(changed, copy).ran == ("report",)
@@ -155,6 +156,36 @@ def test_training_stages_under_torchrun(run, tmp_path):
             bound = 1e-3 * float(a.norm()) + 1e-6 * a.numel() ** 0.5
             assert diff <= bound, f"{name}: ||two ranks - one|| = {diff:.3e} > {bound:.3e} (worst element {float((b - a).abs().max()):.3e})"
     assert (copy / ".torchrun" / "train_mv.json").is_file()
+
+
+@pytest.mark.slow
+def test_real_stage_on_two_kitti_tracks(run, tmp_path):
+    """--real on two short tracks of the shared KITTI sequence, added to a finished run: only the real stage and
+    the report run; every method is scored in the wild against all of a track's sweeps."""
+    from kitti_tracks import write_short_tracks
+
+    config, out, _ = run
+    root = write_short_tracks(tmp_path / "kitti" / "training")
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    real = dataclasses.replace(config, real=str(root), real_sweeps=3)
+    result = run_pipeline(real, copy)
+    assert result.ran == ("real", "report")
+    with open(copy / "report" / "results_real.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["method"] for r in rows] == METHODS
+    for r in rows:
+        assert float(r["acd_mean"]) > 0 and float(r["acd_median"]) > 0 and 0 <= float(r["recall_mean"]) <= 100
+        assert r["n"] == "2" and r["recall_reading"] == "distance" and r["sweep_rule"] == "spread"
+    # The methods read 3 spread sweeps per track; the ground truth holds all of them (8 and 12).
+    chosen = json.loads((copy / "real" / "sweeps" / "manifest.json").read_text())
+    assert chosen["totals"]["sweeps"] == 6
+    assert sorted(len(v) for v in chosen["config"]["keep"].values()) == [3, 3]
+    assert json.loads((copy / "real" / "sweeps_all" / "manifest.json").read_text())["totals"]["sweeps"] == 20
+    md = (copy / "report" / "results.md").read_text()
+    assert "## Real vehicles" in md and "`spread` rule" in md
+    assert list((copy / "report" / "figures_real").glob("*.png"))
+    assert run_pipeline(real, copy).ran == ()
 
 
 @pytest.mark.slow
@@ -215,16 +246,17 @@ def test_presets_resolve_and_keep_to_their_docs():
     from mvdeepsdf.fitting import PROTOCOLS
     from mvdeepsdf.decoder.train import TRAIN_PRESETS
 
-    assert set(PIPELINE_PRESETS) == {"ci", "cpu", "paper"}
+    assert set(PIPELINE_PRESETS) == {"ci", "cpu", "apollo", "paper"}
     for name, preset in PIPELINE_PRESETS.items():
         assert preset.name == name
         assert PipelineConfig.from_dict(preset.to_dict()) == preset
         definition = load_dataset_definition(preset.dataset)
-        assert definition.name == f"procedural_{name}"
+        assert definition.name == ("apollo_cars" if name == "apollo" else f"procedural_{name}")
         assert preset.decoder_preset in TRAIN_PRESETS and preset.fit_protocol in PROTOCOLS
-        # The sweeps are rendered with the dataset's seed, the rest with the preset's: for the shipped
+        # The sweeps are rendered with the dataset's seed, the rest with the preset's: for the procedural
         # presets the two are equal, so the seed rule (pipelines.context) changes none of their outputs.
-        assert definition.seed == preset.seed
+        # (apollo_cars' seed 2 chooses its split; the apollo preset's training seed is 0.)
+        assert definition.seed == preset.seed or name == "apollo"
     paper = PIPELINE_PRESETS["paper"]
     stated = {f: m.group(1) for f, doc in _field_docs().items() if (m := re.search(r"\(the paper: ([^)]+)\)", doc))}
     assert len(stated) >= 8, stated
@@ -246,7 +278,7 @@ def test_pipeline_preset_overrides():
     assert pipeline_preset("ci", mv_epochs=2) == dataclasses.replace(PIPELINE_PRESETS["ci"], mv_epochs=2)
     with pytest.raises(ValueError, match=r"unknown pipeline config field\(s\) \['mv_epoch'\]; known: .*'mv_epochs'"):
         pipeline_preset("ci", mv_epoch=2)
-    with pytest.raises(ValueError, match="unknown pipeline preset 'gpu'; presets: ci, cpu, paper"):
+    with pytest.raises(ValueError, match="unknown pipeline preset 'gpu'; presets: ci, cpu, apollo, paper"):
         pipeline_preset("gpu")
     with pytest.raises(ValueError, match="ablations"):
         pipeline_preset("ci", ablations=("full",))

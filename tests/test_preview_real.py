@@ -8,7 +8,6 @@ repository).
 
 from __future__ import annotations
 
-import os
 import struct
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import pytest
 from typer.testing import CliRunner
 
 import extract_scenes as scenes
+from kitti_tracks import write_short_tracks
 from data_manifests import Manifest
 from pcgen.cli import app
 from pcgen.extract import ExtractConfig, extract_dataset, plan_extraction
@@ -24,12 +24,6 @@ from pcgen.preview import render_real_preview
 
 runner = CliRunner()
 
-TRACKING = Path(os.environ.get("PCGEN_KITTI_TRACKING_TEST_DATA",
-                               Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-tracking")) / "training"
-REAL_TRACKS = {4: "Car", 5: "Car"}
-"""Two short tracks of sequence 0000: track 4 is labelled in frames 113-120, track 5 in 109-143."""
-REAL_FRAMES = range(109, 121)
-"""The frames kept for the test (12 scans): track 4 whole, track 5's first 12."""
 PNG_WIDTH = 1200
 """Pixels: the preview is 12 inches wide at 100 dpi."""
 
@@ -102,19 +96,7 @@ def test_render_real_preview_without_ground_truth_or_frame_numbers(tmp_path):
 # -- two short tracks of the real KITTI tracking sequence -------------------------------------------
 @pytest.fixture(scope="module")
 def real_out(tmp_path_factory):
-    if not (TRACKING / "label_02" / "0000.txt").is_file():
-        pytest.skip(f"real KITTI tracking files not found in {TRACKING.parent} (expected ../shared/data/kitti-tracking "
-                    "next to the checkout, or set PCGEN_KITTI_TRACKING_TEST_DATA)")
-    root = tmp_path_factory.mktemp("kitti_tracking") / "training"
-    (root / "label_02").mkdir(parents=True)
-    (root / "calib").mkdir()
-    (root / "velodyne" / "0000").mkdir(parents=True)
-    (root / "calib" / "0000.txt").write_bytes((TRACKING / "calib" / "0000.txt").read_bytes())
-    lines = [ln for ln in (TRACKING / "label_02" / "0000.txt").read_text().splitlines()
-             if ln.split() and int(ln.split()[0]) in REAL_FRAMES and int(ln.split()[1]) in REAL_TRACKS]
-    (root / "label_02" / "0000.txt").write_text("\n".join(lines) + "\n")
-    for frame in REAL_FRAMES:  # links, not copies
-        (root / "velodyne" / "0000" / f"{frame:06d}.bin").symlink_to(TRACKING / "velodyne" / "0000" / f"{frame:06d}.bin")
+    root = write_short_tracks(tmp_path_factory.mktemp("kitti_tracking") / "training")
     config = ExtractConfig(format="kitti-tracking")
     out = tmp_path_factory.mktemp("real_extracted") / "out"
     extract_dataset(plan_extraction(root, config), config, out)

@@ -10,7 +10,7 @@ import pytest
 from data_manifests import validate_dataset
 from mvdeepsdf.ops.fps import farthest_point_indices_reference
 from mvdeepsdf.data.latents import read_latents, write_latents
-from mvdeepsdf.data.subsets import POINT_COLUMNS, subset_latents, subset_sweeps
+from mvdeepsdf.data.subsets import POINT_COLUMNS, choose_sweeps, subset_latents, subset_sweeps, sweep_counts
 from mvdeepsdf.data.sweeps import SweepDataError, SweepReader
 from sdf_fixtures import SHAPES
 from test_fit_latents import write_sweep_folder
@@ -51,6 +51,42 @@ def test_short_sweeps_are_kept_whole_and_split_filters(tmp_path):
         subset_sweeps(tmp_path / "missing", tmp_path / "x")
     with pytest.raises(ValueError):
         subset_sweeps(src, tmp_path / "x", points=0)
+
+
+def test_choose_sweeps_spread_and_densest():
+    counts = {"a": [(i, n) for i, n in enumerate([5, 50, 7, 40, 9, 60, 3, 20, 11, 30])], "short": [(2, 9), (0, 4)]}
+    # spread: round(linspace(0, 9, 4)) = 0, 3, 6, 9 (first and last included); a short track keeps all, in order.
+    assert choose_sweeps(counts, 4) == {"a": [0, 3, 6, 9], "short": [0, 2]}
+    # densest: the 4 with the most points (60, 50, 40, 30), returned in track order.
+    assert choose_sweeps(counts, 4, "densest") == {"a": [1, 3, 5, 9], "short": [0, 2]}
+    assert choose_sweeps({"t": [(0, 5), (1, 5), (2, 5)]}, 2, "densest") == {"t": [0, 1]}  # ties: lower index
+    assert choose_sweeps(counts, 1)["a"] == [0]
+    assert choose_sweeps(counts, 10) == choose_sweeps(counts, 20) == {"a": list(range(10)), "short": [0, 2]}
+    with pytest.raises(ValueError, match="unknown sweep rule"):
+        choose_sweeps(counts, 4, "random")
+    with pytest.raises(ValueError, match=">= 1"):
+        choose_sweeps(counts, 0)
+
+
+def test_keep_writes_the_chosen_sweeps_with_their_indices(tmp_path):
+    src = write_sweep_folder(tmp_path / "src", [A, B], sweeps=5, points=30)
+    counts = sweep_counts(src)
+    assert {iid: sorted(i for i, _ in v) for iid, v in counts.items()} == {A: list(range(5)), B: list(range(5))}
+    assert sorted((iid, i, n) for iid, v in counts.items() for i, n in v) == \
+           sorted((r["instance_id"], r["sweep_index"], r["num_points"]) for r in _rows(src))
+    chosen = choose_sweeps(counts, 3)
+    assert chosen == {A: [0, 2, 4], B: [0, 2, 4]}
+    s = subset_sweeps(src, tmp_path / "sub", keep={A: chosen[A], B: [1]})
+    assert s.keys == {(A, 0), (A, 1), (A, 2), (B, 0)}  # renumbered in order: the data contract's 0..k-1
+    before = {(r["instance_id"], r["sweep_index"]): r for r in _rows(src)}
+    source_index = {(A, 0): 0, (A, 1): 2, (A, 2): 4, (B, 0): 1}
+    for row in _rows(tmp_path / "sub"):
+        orig = before[(row["instance_id"], source_index[(row["instance_id"], row["sweep_index"])])]
+        assert row == {**orig, "sweep_index": row["sweep_index"]}
+    report = validate_dataset(tmp_path / "sub")
+    assert report.ok, report.issues
+    assert [len(v.sweeps) for v in SweepReader(tmp_path / "sub").vehicles()] == [3, 1]
+    assert subset_sweeps(src, tmp_path / "one", keep={A: [3]}).keys == {(A, 0)}
 
 
 def test_latent_subset_keeps_only_the_kept_sweeps(tmp_path):

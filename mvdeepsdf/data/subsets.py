@@ -9,6 +9,8 @@ unchanged.
   max_sweeps`` of the vehicles of one split, optionally reducing every sweep to ``points``
   points by farthest point sampling (every per-point column is reduced alike; a sweep with fewer
   points is kept whole, never padded). Rows keep the source shard's schema.
+- :func:`choose_sweeps` picks ``k`` sweeps of each vehicle of a long real track by a documented,
+  deterministic rule (``spread`` or ``densest``); ``subset_sweeps(keep=...)`` writes them.
 - :func:`subset_latents` copies a latents folder keeping the per-sweep codes of the sweeps a
   subset kept, so codes fitted once on all sweeps serve every sweep-count subset.
 
@@ -19,6 +21,7 @@ config hash in the new config.
 from __future__ import annotations
 
 import logging
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,7 +35,7 @@ from mvdeepsdf import __version__
 from mvdeepsdf.data.sweeps import SweepDataError
 from mvdeepsdf.ops.fps import farthest_point_indices
 
-__all__ = ["SubsetSummary", "subset_sweeps", "subset_latents", "POINT_COLUMNS"]
+__all__ = ["SubsetSummary", "SWEEP_RULES", "choose_sweeps", "sweep_counts", "subset_sweeps", "subset_latents", "POINT_COLUMNS"]
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +57,53 @@ class SubsetSummary:
     """Points kept over all sweeps."""
     keys: frozenset[tuple[str, int]]
     """``(instance_id, sweep_index)`` of every kept sweep."""
+
+
+SWEEP_RULES = ("spread", "densest")
+"""Rules of :func:`choose_sweeps`."""
+
+
+def choose_sweeps(counts: Mapping[str, Sequence[tuple[int, int]]], k: int, rule: str = "spread") -> dict[str, list[int]]:
+    """The sweeps (``sweep_index``, ascending) each vehicle keeps: at most ``k`` of its sweeps.
+
+    Args:
+        counts: instance id -> ``(sweep_index, num_points)`` of each of its sweeps (any order).
+        k: sweeps to keep per vehicle (>= 1); a vehicle with at most ``k`` sweeps keeps all of them.
+        rule: ``spread``: the sweeps at ``round(linspace(0, S - 1, k))`` of the vehicle's S sweeps in
+            ``sweep_index`` (track) order, first and last included: views spread over the whole
+            pass, as the synthetic protocol's poses spread around the car. ``densest``: the ``k``
+            sweeps with the most points (ties: the lower index): the closest, best-covered views,
+            often neighbouring frames.
+    """
+    if k < 1:
+        raise ValueError(f"sweeps to keep must be >= 1, got {k}")
+    if rule not in SWEEP_RULES:
+        raise ValueError(f"unknown sweep rule {rule!r}; rules: {', '.join(SWEEP_RULES)}")
+    chosen: dict[str, list[int]] = {}
+    for iid, sweeps in counts.items():
+        ordered = sorted((int(i), int(n)) for i, n in sweeps)
+        if len(ordered) <= k:
+            chosen[iid] = [i for i, _ in ordered]
+        elif rule == "spread":
+            positions = np.round(np.linspace(0, len(ordered) - 1, k)).astype(int)
+            chosen[iid] = [ordered[p][0] for p in positions]
+        else:
+            densest = sorted(ordered, key=lambda s: (-s[1], s[0]))[:k]
+            chosen[iid] = sorted(i for i, _ in densest)
+    return chosen
+
+
+def sweep_counts(folder: str | Path) -> dict[str, list[tuple[int, int]]]:
+    """instance id -> ``(sweep_index, num_points)`` of every sweep of a sweep folder (verified as read)."""
+    data = _source(Path(folder), SWEEPS.name)
+    out: dict[str, list[tuple[int, int]]] = {}
+    try:
+        for _, table in data.iter_tables(columns=["instance_id", "sweep_index", "num_points"]):
+            for iid, i, n in zip(*(table.column(c).to_pylist() for c in ("instance_id", "sweep_index", "num_points"))):
+                out.setdefault(iid, []).append((int(i), int(n)))
+    except DatasetError as exc:
+        raise SweepDataError.wrap(exc) from None
+    return out
 
 
 def _source(folder: Path, kind: str) -> Dataset:
@@ -91,6 +141,16 @@ def _reduce_points(table: pa.Table, points: int) -> pa.Table:
     return out.set_column(i, out.schema.field(i), pa.array(counts, pa.int32()))
 
 
+def _renumber(table: pa.Table, keep: Mapping[str, Collection[int]]) -> pa.Table:
+    """Rows with each vehicle's kept sweeps numbered 0, 1, ... in their ``sweep_index`` order (the data
+    contract wants consecutive sweep indices; a real row's ``frame_id`` still names its scan)."""
+    rank = {iid: {int(i): r for r, i in enumerate(sorted(int(i) for i in v))} for iid, v in keep.items()}
+    pairs = zip(table.column("instance_id").to_pylist(), table.column("sweep_index").to_pylist())
+    index = pa.array([rank[iid][int(i)] for iid, i in pairs], table.schema.field("sweep_index").type)
+    i = table.schema.get_field_index("sweep_index")
+    return table.set_column(i, table.schema.field(i), index)
+
+
 def subset_sweeps(
     src: str | Path,
     dst: str | Path,
@@ -98,6 +158,7 @@ def subset_sweeps(
     max_sweeps: int | None = None,
     points: int | None = None,
     split: str | None = None,
+    keep: Mapping[str, Collection[int]] | None = None,
 ) -> SubsetSummary:
     """Write the subset of sweep folder ``src`` into ``dst`` (see the module docstring).
 
@@ -105,6 +166,9 @@ def subset_sweeps(
         max_sweeps: keep sweeps ``0 .. max_sweeps - 1`` of each vehicle (None: all).
         points: reduce sweeps with more points to this many by FPS (None: keep every point).
         split: keep only vehicles of this split (None: all).
+        keep: instance id -> the ``sweep_index`` values to keep (e.g. from :func:`choose_sweeps`);
+            vehicles not in it are dropped; the kept sweeps are numbered 0, 1, ... in their order
+            (the manifest's config records the source indices under ``keep``; None: no such filter).
 
     Raises:
         SweepDataError: ``src`` is not a complete sweep folder, or nothing is left.
@@ -118,16 +182,20 @@ def subset_sweeps(
     manifest = Manifest(
         kind=source.kind, schema_version=source.schema_version, created_by=f"mvdeepsdf {__version__} subset",
         config={"subset_of": source.config_hash, "max_sweeps": max_sweeps, "points": points, "split": split,
+                **({} if keep is None else {"keep": {iid: sorted(int(i) for i in v) for iid, v in sorted(keep.items())}}),
                 "source": source.config},
         expectations=dict(source.expectations),
     )
     if max_sweeps is not None and "sweeps_per_instance" in manifest.expectations:
         manifest.expectations["sweeps_per_instance"] = min(int(manifest.expectations["sweeps_per_instance"]), max_sweeps)
+    if keep is not None:  # the count now differs between vehicles
+        manifest.expectations.pop("sweeps_per_instance", None)
     dst.mkdir(parents=True, exist_ok=True)
     (dst / MANIFEST_NAME).unlink(missing_ok=True)  # the manifest is written last
     for old in dst.glob("*.parquet"):
         old.unlink()
 
+    wanted = None if keep is None else {(iid, int(i)) for iid, v in keep.items() for i in v}
     keys: set[tuple[str, int]] = set()
     total_points = 0
     kind: ShardKind | None = None
@@ -142,7 +210,12 @@ def subset_sweeps(
                 mask &= np.asarray(table.column("split").to_pylist()) == split
             if max_sweeps is not None:
                 mask &= table.column("sweep_index").to_numpy() < max_sweeps
+            if keep is not None:
+                pairs = zip(table.column("instance_id").to_pylist(), table.column("sweep_index").to_pylist())
+                mask &= np.array([(iid, int(i)) in wanted for iid, i in pairs], dtype=bool)
             table = table.filter(pa.array(mask))
+            if keep is not None and table.num_rows:
+                table = _renumber(table, keep)
             if points is not None and table.num_rows:
                 table = _reduce_points(table, points)
             for iid in dict.fromkeys(table.column("instance_id").to_pylist()):  # one vehicle per write
