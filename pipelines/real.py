@@ -87,7 +87,7 @@ def run_real(ctx: RunContext) -> dict[str, Any]:
     sweeps, chosen = _choose(ctx, all_sweeps, root / "sweeps")
     latents = _fit(ctx, sweeps, root / "latents")
     methods = _reconstruct(ctx, sweeps, latents, root / "reconstruct")
-    result = _evaluate(ctx, methods, all_sweeps, root / "evaluate")
+    result = _evaluate(ctx, methods, all_sweeps, sweeps, root / "evaluate")
     rows = [{"method": m.method, "acd_mean": f"{m.mean:.6g}", "acd_median": f"{m.median:.6g}",
              "recall_mean": f"{m.recall:.6g}", "n": m.n, "missing": m.missing, "recall_reading": "distance",
              "sweeps_per_vehicle": c.real_sweeps, "sweep_rule": c.real_sweep_rule} for m in result.methods]
@@ -157,10 +157,10 @@ def _reconstruct(ctx: RunContext, sweeps: Path, latents: dict[str, Path], out: P
     return [(m, folders[m]) for m in (*METHOD_ORDER, *mv_methods(c))]
 
 
-def _evaluate(ctx: RunContext, methods: list[tuple[str, Path]], all_sweeps: Path, out: Path):
+def _evaluate(ctx: RunContext, methods: list[tuple[str, Path]], all_sweeps: Path, sweeps: Path, out: Path):
     from mvdeepsdf.evaluation.scoring import evaluate
 
-    return evaluate(methods, out, _eval_config(ctx), sweeps=all_sweeps)
+    return evaluate(methods, out, _eval_config(ctx), sweeps=all_sweeps, input_sweeps=sweeps)
 
 
 def real_markdown(ctx: RunContext, rows: list[dict[str, Any]], chosen: dict[str, list[int]]) -> str:

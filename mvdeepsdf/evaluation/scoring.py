@@ -337,6 +337,7 @@ def evaluate(
     *,
     gt_meshes: Location | None = None,
     sweeps: Location | None = None,
+    input_sweeps: Location | None = None,
 ) -> EvalResult:
     """Score every method's meshes and write the tables and figures (module docstring).
 
@@ -348,6 +349,9 @@ def evaluate(
         config: protocol and sampling; defaults to :class:`EvalConfig`'s (synthetic).
         gt_meshes: folder of ground-truth ``<instance_id>.ply`` (needed by ``synthetic``).
         sweeps: sweep folder (needed by ``wild``; for ``synthetic`` only drawn in the figures).
+        input_sweeps: the sweeps the methods read, when they are fewer than ``sweeps`` (a real track's
+            chosen sweeps, with all of them as the ground truth): drawn in the figures' sweeps row
+            instead of ``sweeps``; None: ``sweeps``.
 
     Returns:
         An :class:`EvalResult`.
@@ -379,6 +383,7 @@ def evaluate(
     if config.instances:
         union = [i for i in union if i in set(config.instances)]
     stacked = _stacked_sweeps(sweeps, set(union)) if sweeps is not None else {}
+    drawn_sweeps = stacked if input_sweeps is None else _stacked_sweeps(input_sweeps, set(union))
     if config.protocol == "synthetic" or config.unit_sphere:
         with_mesh = [i for i in union if _gt_mesh_path(gt, i) is not None]
     if config.protocol == "synthetic":
@@ -424,7 +429,7 @@ def evaluate(
                 gt_points = statistical_outlier_removal(raw, k=config.sor_k, std_ratio=config.sor_std_ratio) / scale
             if iid in draw:  # subsampled now: only what is drawn is kept
                 panels[iid] = {"gt": report_figures.subsample(gt_points, fp), "methods": {},
-                               "sweeps": [np.asarray(p, dtype=np.float64) / scale for p in stacked.get(iid) or []]}
+                               "sweeps": [np.asarray(p, dtype=np.float64) / scale for p in drawn_sweeps.get(iid) or []]}
             for m in listed:
                 scores, clouds = [], {}
                 for k, path in m.meshes[iid]:
