@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 import pipelines.demo
+from pipelines.real_study import DEFAULT_VARIANTS
 from data_manifests.config_defaults import config_default
 from data_manifests.exit_codes import NOTHING_DONE, check_output_folder, cli_group, job_exit_code
 
@@ -101,6 +102,27 @@ def run(
         raise typer.Exit(2)
     ran = ", ".join(result.ran) or "nothing (all stages complete)"
     typer.echo(f"pipeline {preset} -> {out}: ran {ran} in {result.seconds:.1f} s", err=True)
+
+
+@app.command("real-study")
+def real_study(
+    out: Annotated[Path, typer.Option("--out", help="A finished run folder with a real table (pipelines run --real ROOT).")],
+    variants: Annotated[str, typer.Option(help="Comma-separated <rule>_<sweeps> variants (rule spread or densest; sweeps a number or all).")] = ",".join(DEFAULT_VARIANTS),
+) -> None:
+    """The real table again with other sweep choices: same models, same tracks and ground truth (DIR/real_study/)."""
+    import logging
+
+    from pipelines.context import StageError
+    from pipelines.real_study import run_real_study
+
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("pipelines").setLevel(logging.INFO)
+    try:
+        rows = run_real_study(out, tuple(v.strip() for v in variants.split(",") if v.strip()))
+    except (StageError, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(NOTHING_DONE)
+    typer.echo(f"real study -> {out / 'real_study'}: {len(rows)} rows (study.csv, study.md)", err=True)
 
 
 @app.callback()

@@ -8,15 +8,19 @@ Folders, under DIR/real::
 
     sweeps_all/        ``pcgen extract ROOT``: every usable sweep of every tracked vehicle (+ ground_truth/)
     sweeps/            the sweeps the methods read: at most ``real_sweeps`` per vehicle, by ``real_sweep_rule``
+                       (numbered 0, 1, ... in track order; ``frame_id`` names the scan, the manifest the source index)
     latents/sweep/     per-sweep latents of those sweeps (DeepSDF best single sweep, mean latent, MV-DeepSDF's inputs)
     latents/stacked/   one latent per vehicle fitted to those sweeps stacked (DeepSDF + MS)
-    reconstruct/       every method's meshes (:mod:`mvdeepsdf.evaluation.reconstruction`)
+    reconstruct/       every method's meshes (:mod:`mvdeepsdf.evaluation.reconstruction`), and
+                       deepsdf_densest_single/: DeepSDF on the chosen sweep with the most points
     evaluate/          the wild protocol; its ground truth is *all* of a track's sweeps, stacked and cleaned
     results_real.csv   one row per method: method, acd_mean, acd_median, recall_mean, n, ...
     results_real.md    the table, with how it was made
 
 Every method reads the same chosen sweeps, so the comparison is like for like; the ground truth
 holds every sweep of the track, the chosen ones included (the paper's in-the-wild protocol).
+The paper's single-sweep baseline is scored by its best sweep, chosen with the ground truth: an
+oracle. The table adds DeepSDF on the densest chosen sweep, a choice a car on the road can make.
 
 Sweep choice (:func:`mvdeepsdf.data.subsets.choose_sweeps`): ``spread`` (default) takes the
 sweeps at evenly spaced positions of the track, first and last included, so the chosen views
@@ -41,7 +45,7 @@ from typing import Any
 from data_manifests import write_bytes_atomic
 from pipelines.context import METHOD_ORDER, RunContext, StageError, count_logger, eval_config, fitting_protocol, mv_methods
 
-__all__ = ["REAL_CSV", "REAL_MD", "REAL_FIELDS", "real_config", "run_real", "check_real", "real_markdown"]
+__all__ = ["DENSEST_SINGLE", "REAL_CSV", "REAL_MD", "REAL_FIELDS", "real_config", "run_real", "check_real", "real_markdown"]
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +53,8 @@ REAL_CSV = "results_real.csv"
 """The real table, in DIR/real (and copied into DIR/report)."""
 REAL_MD = "results_real.md"
 """The real table as Markdown, in DIR/real (appended to DIR/report/results.md)."""
+DENSEST_SINGLE = "deepsdf_densest_single"
+"""The real table's non-oracle single-sweep row: DeepSDF on the chosen sweep with the most points."""
 REAL_FIELDS = ("method", "acd_mean", "acd_median", "recall_mean", "n", "missing", "recall_reading",
                "sweeps_per_vehicle", "sweep_rule")
 """Columns of :data:`REAL_CSV`."""
@@ -77,16 +83,23 @@ def real_config(ctx: RunContext) -> dict[str, Any]:
             "methods": sorted(mv_methods(c)), "eval": _eval_config(ctx).to_dict()}
 
 
-def run_real(ctx: RunContext) -> dict[str, Any]:
-    """Extract, choose the sweeps, fit, reconstruct and score the real vehicles (module docstring)."""
+def run_real(ctx: RunContext, folder: str = "real", all_sweeps: Path | None = None) -> dict[str, Any]:
+    """Extract, choose the sweeps, fit, reconstruct and score the real vehicles (module docstring).
+
+    ``folder``: where under DIR (the stage's ``real``; :mod:`pipelines.real_study` runs variants
+    elsewhere); ``all_sweeps``: an extracted folder to use instead of extracting again.
+    """
     c = ctx.config
     if c.real is None:
         return {"real": None}
-    root = ctx.path("real")
-    all_sweeps = _extract(ctx, root / "sweeps_all")
+    root = ctx.path(folder)
+    if all_sweeps is None:
+        all_sweeps = _extract(ctx, root / "sweeps_all")
     sweeps, chosen = _choose(ctx, all_sweeps, root / "sweeps")
     latents = _fit(ctx, sweeps, root / "latents")
     methods = _reconstruct(ctx, sweeps, latents, root / "reconstruct")
+    methods.insert(1, (DENSEST_SINGLE, _densest_single(sweeps, dict(methods)["deepsdf_best_single"],
+                                                        root / "reconstruct" / DENSEST_SINGLE)))
     result = _evaluate(ctx, methods, all_sweeps, sweeps, root / "evaluate")
     rows = [{"method": m.method, "acd_mean": f"{m.mean:.6g}", "acd_median": f"{m.median:.6g}",
              "recall_mean": f"{m.recall:.6g}", "n": m.n, "missing": m.missing, "recall_reading": "distance",
@@ -157,6 +170,26 @@ def _reconstruct(ctx: RunContext, sweeps: Path, latents: dict[str, Path], out: P
     return [(m, folders[m]) for m in (*METHOD_ORDER, *mv_methods(c))]
 
 
+def _densest_single(sweeps: Path, per_sweep: Path, out: Path) -> Path:
+    """A method folder holding, per vehicle, DeepSDF's mesh of its densest chosen sweep (``<id>.ply``).
+
+    The best single sweep is chosen with the ground truth (an oracle no vehicle on the road has);
+    this row picks the sweep by what the car sees (the most points; ties: the lower index), falling
+    back to the next densest when a sweep's latent gave no surface."""
+    from mvdeepsdf.data.subsets import sweep_counts
+    from mvdeepsdf.evaluation.scoring import list_meshes
+
+    meshes = list_meshes("deepsdf_best_single", per_sweep).meshes
+    out.mkdir(parents=True, exist_ok=True)
+    for iid, counts in sorted(sweep_counts(sweeps).items()):
+        files = {k: path for k, path in meshes.get(iid, [])}
+        order = [k for k, _ in sorted(counts, key=lambda s: (-s[1], s[0])) if k in files]
+        if order:
+            path = Path(files[order[0]])
+            write_bytes_atomic(out / f"{iid}{path.suffix}", path.read_bytes())
+    return out
+
+
 def _evaluate(ctx: RunContext, methods: list[tuple[str, Path]], all_sweeps: Path, sweeps: Path, out: Path):
     from mvdeepsdf.evaluation.scoring import evaluate
 
@@ -180,7 +213,8 @@ def real_markdown(ctx: RunContext, rows: list[dict[str, Any]], chosen: dict[str,
               "track's sweeps stacked, outliers removed. ACD x 1e3 in squared canonical units (the box's half-length "
               f"is 1); recall: share of the ground-truth points within distance {t:g} of the reconstruction (the "
               "distance reading: the squared one is near 100 % for every method here). The best single sweep is an "
-              "oracle: the sweep whose mesh scores best against the ground truth.", ""]
+              "oracle: the sweep whose mesh scores best against the ground truth; the densest single sweep is "
+              "chosen without it (the sweep with the most points).", ""]
     return "\n".join(lines)
 
 

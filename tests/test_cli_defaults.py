@@ -238,6 +238,7 @@ CLI_ONLY: dict[tuple[str, str], set[str]] = {
     ("mvdeepsdf", "evaluate"): {"methods", "run", "verbose"},
     ("pipelines", "demo"): {"out"},
     ("pipelines", "run"): {"preset", "until"},
+    ("pipelines", "real-study"): {"variants"},
 }
 """Options that fill no config field (sources, output files, logging, torch threads, the run's preset name)."""
 

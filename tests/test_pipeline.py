@@ -173,7 +173,9 @@ def test_real_stage_on_two_kitti_tracks(run, tmp_path):
     assert result.ran == ("real", "report")
     with open(copy / "report" / "results_real.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert [r["method"] for r in rows] == METHODS
+    assert [r["method"] for r in rows] == [METHODS[0], "deepsdf_densest_single", *METHODS[1:]]
+    best, densest = rows[0], rows[1]
+    assert float(best["acd_mean"]) <= float(densest["acd_mean"])  # the oracle's choice is the best sweep
     for r in rows:
         assert float(r["acd_mean"]) > 0 and float(r["acd_median"]) > 0 and 0 <= float(r["recall_mean"]) <= 100
         assert r["n"] == "2" and r["recall_reading"] == "distance" and r["sweep_rule"] == "spread"
@@ -186,6 +188,17 @@ def test_real_stage_on_two_kitti_tracks(run, tmp_path):
     assert "## Real vehicles" in md and "`spread` rule" in md
     assert list((copy / "report" / "figures_real").glob("*.png"))
     assert run_pipeline(real, copy).ran == ()
+    # The study: the run's own setting read back, one more variant run on the same tracks.
+    r = CliRunner().invoke(app, ["real-study", "--out", str(copy), "--variants", "spread_3,densest_2"])
+    assert r.exit_code == 0, r.output
+    with open(copy / "real_study" / "study.csv", newline="") as f:
+        study = list(csv.DictReader(f))
+    assert [(s["variant"], s["method"]) for s in study[:len(rows)]] == [("spread_3", r["method"]) for r in rows]
+    assert [s["acd_mean"] for s in study[:len(rows)]] == [r["acd_mean"] for r in rows]
+    assert {s["variant"] for s in study[len(rows):]} == {"densest_2"} and len(study) == 2 * len(rows)
+    assert "| densest 2 |" in (copy / "real_study" / "study.md").read_text()
+    r = CliRunner().invoke(app, ["real-study", "--out", str(copy), "--variants", "random_3"])
+    assert r.exit_code == 2 and "variant 'random_3'" in r.output
 
 
 @pytest.mark.slow

@@ -91,6 +91,7 @@ PROTOCOLS = ("synthetic", "wild")
 
 METHOD_TITLES = {
     "deepsdf_best_single": "DeepSDF (best single sweep)",
+    "deepsdf_densest_single": "DeepSDF (densest single sweep)",
     "deepsdf_stacked": "DeepSDF + MS (stacked)",
     "mean_latent": "Mean of the sweep latents",
     "mvdeepsdf": "MV-DeepSDF",
