@@ -34,7 +34,7 @@ from pcgen.sdf.samples import SdfConfig
 app = typer.Typer(help="PCGen-style virtual LiDAR over normalised vehicle meshes (exit codes: 0 all done, "
                   "1 some items failed, 2 nothing done or a usage error).", no_args_is_help=True, add_completion=False,
                   cls=cli_group("pcgen"))
-meshes_app = typer.Typer(help="Mesh sources: list and export.", no_args_is_help=True)
+meshes_app = typer.Typer(help="Mesh sources: list, export and match to real boxes.", no_args_is_help=True)
 app.add_typer(meshes_app, name="meshes")
 console = Console(stderr=True)
 
@@ -158,6 +158,7 @@ def render(
     out: Annotated[str, typer.Option("--out", help="Output folder (or s3://bucket/prefix) for shards and manifest.json.")],
     meshes: MeshesOpt = MESHES,
     lidar: Annotated[str, typer.Option(help="Sensor: waymo, kitti, vdc, or a .toml/.json/.yaml file.")] = "waymo",
+    poses: Annotated[Optional[str], typer.Option("--poses", help="Pose replay: a sweep folder (e.g. pcgen extract output); one sweep per row, the sensor at the row's sensor_origin and scale (metres_per_unit), keeping its instance_id, sweep_index, frame_id and track_id. --meshes is then one mesh for every vehicle, or a folder of <instance_id>.ply/.obj; --sweeps and the pose ranges are not used.")] = None,
     sweeps: Annotated[int, typer.Option(min=1, help="Sweeps per vehicle.")] = config_default(PoseConfig, "sweeps"),
     seed: Annotated[int, typer.Option(help="Global seed (per-vehicle randomness depends on seed and instance id only).")] = config_default(RenderConfig, "seed"),
     workers: WorkersOpt = WORKERS,
@@ -180,7 +181,8 @@ def render(
     overwrite: OverwriteOpt = config_default(pcgen.job.render_dataset, "overwrite"),
     verbose: VerboseOpt = False,
 ) -> None:
-    """Render LiDAR sweeps of vehicles into Parquet shards (resumes an interrupted run).
+    """Render LiDAR sweeps of vehicles into Parquet shards (resumes an interrupted run). With --poses DIR:
+    replay the sensor positions of DIR's sweeps instead of sampling poses (pose replay, docs/real-data.md).
 
     Exit code 0: every vehicle rendered; 1: some failed (listed in manifest.json); 2: nothing rendered."""
     _start_job(out, verbose)
@@ -188,14 +190,21 @@ def render(
     from pcgen.lidar import SensorConfigError, resolve_lidar
     from pcgen.meshes.sources import MeshError, resolve_meshes
 
+    poses_dir = poses
     try:
         sensor = resolve_lidar(lidar)
         poses = PoseConfig(sweeps=sweeps, range_min=range_min, range_max=range_max, height_min=height_min, height_max=height_max)
-        items = resolve_meshes(meshes, _axes(forward, up), real_length, units)
+        items = [] if poses_dir is not None else resolve_meshes(meshes, _axes(forward, up), real_length, units)
     except (SensorConfigError, MeshError, ValueError) as exc:
         _fail(str(exc))
     if backend not in RENDER_BACKENDS:
         _fail(f"--backend {backend!r}: choose {' or '.join(RENDER_BACKENDS)}")
+    if poses_dir is not None:
+        _render_replay(poses_dir, meshes, sensor, out, seed=seed, no_noise=no_noise, backend=backend, no_cull=no_cull,
+                       dataset=dataset, axes=_axes(forward, up), real_length=real_length, units=units, executor=executor,
+                       workers=workers, ray_address=ray_address, max_rows=max_rows, shard_instances=shard_instances,
+                       overwrite=overwrite)
+        return
     splits = _dataset_splits(dataset, items)
     config = RenderConfig(lidar=sensor, poses=poses, seed=seed, noise=not no_noise, backend=backend, cull=not no_cull)
     summary = _run_job(
@@ -212,6 +221,38 @@ def render(
         ("seconds", f"{summary.seconds:.2f}"),
     ])
     exit_job(summary.instances, len(summary.failures), "mesh", out, "manifest.json")
+
+
+def _render_replay(poses: str, meshes: str, sensor, out: str, *, seed: int, no_noise: bool, backend: str, no_cull: bool,
+                   dataset: Optional[str], axes, real_length: float, units: Optional[str], executor: str, workers: int,
+                   ray_address: Optional[str], max_rows: int, shard_instances: Optional[int], overwrite: bool) -> None:
+    """``pcgen render --poses DIR``: the pose replay job (pcgen/replay.py), its summary and exit code."""
+    from data_manifests.opener import DatasetError
+    from pcgen.meshes.sources import MeshError
+    from pcgen.replay import ReplayConfig, plan_replay, replay_dataset
+
+    try:
+        plan = plan_replay(poses, meshes, axes, real_length, units)
+    except (DatasetError, MeshError, ValueError) as exc:
+        _fail(str(exc))  # a DatasetError names the poses folder and the failed check
+    splits = _dataset_splits(dataset, plan.items) or plan.splits
+    config = ReplayConfig(lidar=sensor, seed=seed, noise=not no_noise, backend=backend, cull=not no_cull)
+    summary = _run_job(
+        "replay", replay_dataset, plan, len(plan.items), config, out, executor=executor, workers=workers,
+        ray_address=ray_address, max_rows=max_rows, shard_instances=shard_instances, overwrite=overwrite, splits=splits,
+    )
+    _print_summary("render --poses", out, summary, [
+        ("poses", f"{plan.poses['location']} ({plan.poses['instances']} vehicles, {plan.poses['sweeps']} sweeps)"),
+        ("meshes", meshes),
+        ("lidar", sensor.name + (" (no noise)" if no_noise else "")),
+        ("instances", summary.instances),
+        ("resumed from earlier run", summary.resumed_instances),
+        ("sweeps", summary.sweeps),
+        ("points", summary.points),
+        ("failures", len(summary.failures)),
+        ("seconds", f"{summary.seconds:.2f}"),
+    ])
+    exit_job(summary.instances, len(summary.failures), "vehicle", out, "manifest.json")
 
 
 @app.command()
@@ -423,6 +464,37 @@ def meshes_export(
     for f in failures:
         console.print(f"[yellow]failed[/] {escape(f['instance_id'])}: {escape(f['reason'])}", highlight=False)
     exit_job(len(written), len(failures), "mesh", out)
+
+
+@meshes_app.command("match")
+def meshes_match(
+    tracks: Annotated[str, typer.Argument(help="A sweep folder of real vehicles (pcgen extract output: source records with size_m).")],
+    meshes: Annotated[str, typer.Option("--meshes", help="Candidate CAD models: any mesh source, e.g. \"$MVDEEPSDF_DATA/cars/apollocar3d?forward=+z&up=-y&units=m\".")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for <instance_id>.ply (the chosen model, normalised) and match.json.")],
+) -> None:
+    """Pick for each real vehicle the model whose proportions best fit its labelled box (smallest sum of
+    squared log ratios of length, width and height, the model scaled as pose replay scales it).
+
+    Exit code 0: every vehicle matched; 1: some had no box size (listed in match.json); 2: none matched."""
+    check_output_folder(out)
+    from data_manifests.opener import DatasetError
+    from pcgen.meshes.match import MATCH_FILE, match_meshes
+    from pcgen.meshes.sources import MeshError
+
+    try:
+        report = match_meshes(tracks, meshes, out)
+    except (DatasetError, MeshError, ValueError) as exc:
+        _fail(str(exc))
+    from rich.markup import escape
+
+    for m in report["matches"]:
+        console.print(f"{escape(m['instance_id'])}: {escape(m['model'])} (score {m['score']:.4f}; box "
+                      f"{' x '.join(f'{v:.2f}' for v in m['box_size_m'])} m, model as replayed "
+                      f"{' x '.join(f'{v:.2f}' for v in m['replayed_dimensions_m'])} m)", highlight=False)
+    for f in report["failures"]:
+        console.print(f"[yellow]failed[/] {escape(f['instance_id'])}: {escape(f['reason'])}", highlight=False)
+    console.print(f"wrote {len(report['matches'])} meshes and {MATCH_FILE} to {out} ({report['candidates']} candidates)")
+    exit_job(len(report["matches"]), len(report["failures"]), "vehicle", out, MATCH_FILE)
 
 
 def main() -> None:
