@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+import pcgen.compare
 import pcgen.extract.job
 import pcgen.job
 import pcgen.meshes.sources
@@ -464,6 +465,42 @@ def meshes_export(
     for f in failures:
         console.print(f"[yellow]failed[/] {escape(f['instance_id'])}: {escape(f['reason'])}", highlight=False)
     exit_job(len(written), len(failures), "mesh", out)
+
+
+@app.command()
+def compare(
+    sim: Annotated[str, typer.Argument(help="Simulated sweep folder (e.g. pcgen render --poses REAL output).")],
+    real: Annotated[str, typer.Argument(help="Real sweep folder (e.g. pcgen extract output).")],
+    out: Annotated[str, typer.Option("--out", help="Folder for sweeps.csv, summary.json, report.md and figures/.")],
+    lidar: Annotated[str, typer.Option(help="Sensor whose beam table estimates the rings of rows with ring -1 (real rows): preset or .toml/.json/.yaml file.")] = config_default(pcgen.compare.CompareConfig, "lidar"),
+    alpha: Annotated[float, typer.Option(min=0.0, help="DCD alpha per metre: exp(-alpha d) of the nearest-neighbour distance d in metres (10: exp(-1) at 10 cm).")] = config_default(pcgen.compare.CompareConfig, "alpha_per_m"),
+    no_ring_offset: Annotated[bool, typer.Option("--no-ring-offset", help="Estimate rings from the nominal beam table as it is (no per-sweep elevation offset).")] = not config_default(pcgen.compare.CompareConfig, "ring_offset"),
+    figure_sweeps: Annotated[int, typer.Option(min=0, help="Sweeps drawn sim over real (spread over the real point counts).")] = config_default(pcgen.compare.CompareConfig, "figure_sweeps"),
+    no_figures: Annotated[bool, typer.Option("--no-figures", help="Write no PNG figures.")] = not config_default(pcgen.compare.CompareConfig, "figures"),
+) -> None:
+    """Compare simulated and real sweeps over the (instance_id, sweep_index) keys both folders hold: point
+    counts, density-aware Chamfer distance, one-sided nearest-neighbour distances (metres), range, elevation,
+    incidence and per-ring distributions (docs/real-data.md, Measuring realism).
+
+    Exit code 0: every sweep of both folders compared; 1: some had no counterpart (named in summary.json); 2: no shared sweeps or bad input."""
+    check_output_folder(out)
+    from data_manifests.opener import DatasetError
+    from pcgen.compare import CompareConfig, CompareError, compare_folders
+
+    config = CompareConfig(lidar=lidar, alpha_per_m=alpha, ring_offset=not no_ring_offset, figure_sweeps=figure_sweeps,
+                           figures=not no_figures)
+    try:
+        s = compare_folders(sim, real, out, config)
+    except (DatasetError, CompareError) as exc:
+        _fail(str(exc))
+    def num(v, digits=3):
+        return "-" if v is None else f"{v:.{digits}f}"
+    console.print(f"{s['sweeps']} shared sweeps ({s['unmatched']['count']} unmatched): points sim {s['points_sim']}, real "
+                  f"{s['points_real']}; median sim/real {num(s['median_count_ratio'], 2)}, median |ln ratio| "
+                  f"{num(s['median_abs_log_count_ratio'])}; DCD mean {num(s['dcd_mean'])}; mean NN sim->real "
+                  f"{num(s['nn_sim_to_real_m_mean'])} m, real->sim {num(s['nn_real_to_sim_m_mean'])} m", highlight=False)
+    console.print(f"wrote {out.rstrip('/')}/{{sweeps.csv,summary.json,report.md}} and {len(s['figures'])} figures", highlight=False)
+    exit_job(s["sweeps"], s["unmatched"]["count"], "sweep", out, "summary.json")
 
 
 @meshes_app.command("match")

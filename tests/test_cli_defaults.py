@@ -34,6 +34,7 @@ from mvdeepsdf.runtime.runs import resolve_device
 from mvdeepsdf.decoder.train import TRAIN_PRESETS, TrainDecoderConfig, train_decoder
 from mvdeepsdf.setnet.train import TrainMVConfig, train_mv
 from pcgen import cli as pcgen_cli
+from pcgen.compare import CompareConfig
 from pcgen.extract.config import ExtractConfig
 from pcgen.extract.job import extract_dataset
 from pcgen.job import render_dataset
@@ -133,6 +134,11 @@ FIELDS: dict[tuple[str, str, str], Field] = {
         ("meshes export", "fmt"): Field(export_meshes, "fmt"),
         ("meshes export", "real_length"): Field(resolve_meshes, "real_length_m"),
         ("meshes export", "units"): Field(resolve_meshes, "units"),
+        ("compare", "lidar"): Field(CompareConfig, "lidar"),
+        ("compare", "alpha"): Field(CompareConfig, "alpha_per_m"),
+        ("compare", "no_ring_offset"): Field(CompareConfig, "ring_offset", operator.not_),
+        ("compare", "figure_sweeps"): Field(CompareConfig, "figure_sweeps"),
+        ("compare", "no_figures"): Field(CompareConfig, "figures", operator.not_),
     }.items()
 } | {
     ("mvdeepsdf", *key): value
