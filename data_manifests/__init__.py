@@ -16,32 +16,40 @@ trainer, a notebook, pandas / polars / duckdb users) can depend on it.
 
 from __future__ import annotations
 
-from .atomic import atomic_write_bytes, atomic_write_text, fsync_dir
-from .datasets import (
-    DatasetDefinition, DatasetDefinitionError, assign_split, list_dataset_definitions,
-    load_dataset_definition, split_unit_value,
-)
-from .manifest import (
-    MANIFEST_NAME, MANIFEST_VERSION, STATUS_COMPLETE, STATUS_IN_PROGRESS, Manifest, ManifestError,
-    canonical_json, check_json_schema, config_hash, manifest_schema, next_shard_index, recover_shards,
-)
-from .schemas import (
-    LATENT_KINDS, SDF_SAMPLES, SDF_SCHEMA, latent_schema, latents_kind, KIND_KEY, REQUIRED_SWEEP_COLUMNS,
-    SWEEP_SCHEMA, SWEEPS, VERSION_KEY, ShardKind, schema_metadata, shard_kind,
-)
-from .shards import (
-    DEFAULT_MAX_BYTES, DEFAULT_MAX_ROWS, DEFAULT_ROW_GROUP_SIZE, ShardInfo, ShardWriter, conform_table,
-    sha256_file, shard_name,
-)
-from .opener import Dataset, DatasetError, open_dataset
-from .validate import CHECKS, ERROR, WARNING, Issue, ValidationReport, validate_dataset
-from .storage import Storage, StorageError, is_url, open_storage, write_bytes_atomic, write_json_atomic
-from .executor import EXECUTORS, ExecutorConfig, ExecutorError, TaskFailure, check_executor, open_executor
-from .lock import LOCK_NAME, FolderLock, FolderLockedError, LockHolder, hold_folder_lock, read_lock
-from . import datasets, lock, manifest, schemas, shards, validate
+import importlib
+from typing import TYPE_CHECKING, Any
+
+# The names are re-exported lazily (PEP 562): ``import data_manifests.exit_codes`` (every command
+# line does, for its exit codes) or ``data_manifests.config_defaults`` loads only the standard
+# library, and pyarrow / numpy are imported with the first name that needs them.
+_EXPORTS: dict[str, tuple[str, ...]] = {
+    "atomic": ("atomic_write_bytes", "atomic_write_text", "fsync_dir"),
+    "datasets": (
+        "DatasetDefinition", "DatasetDefinitionError", "assign_split", "list_dataset_definitions",
+        "load_dataset_definition", "split_unit_value",
+    ),
+    "manifest": (
+        "MANIFEST_NAME", "MANIFEST_VERSION", "STATUS_COMPLETE", "STATUS_IN_PROGRESS", "Manifest", "ManifestError",
+        "canonical_json", "check_json_schema", "config_hash", "manifest_schema", "next_shard_index", "recover_shards",
+    ),
+    "schemas": (
+        "LATENT_KINDS", "SDF_SAMPLES", "SDF_SCHEMA", "latent_schema", "latents_kind", "KIND_KEY", "REQUIRED_SWEEP_COLUMNS",
+        "SWEEP_SCHEMA", "SWEEPS", "VERSION_KEY", "ShardKind", "schema_metadata", "shard_kind",
+    ),
+    "shards": (
+        "DEFAULT_MAX_BYTES", "DEFAULT_MAX_ROWS", "DEFAULT_ROW_GROUP_SIZE", "ShardInfo", "ShardWriter", "conform_table",
+        "sha256_file", "shard_name",
+    ),
+    "opener": ("Dataset", "DatasetError", "open_dataset"),
+    "validate": ("CHECKS", "ERROR", "WARNING", "Issue", "ValidationReport", "validate_dataset"),
+    "storage": ("Storage", "StorageError", "is_url", "open_storage", "write_bytes_atomic", "write_json_atomic"),
+    "executor": ("EXECUTORS", "ExecutorConfig", "ExecutorError", "TaskFailure", "check_executor", "open_executor"),
+    "lock": ("LOCK_NAME", "FolderLock", "FolderLockedError", "LockHolder", "hold_folder_lock", "read_lock"),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 
 # The modules re-exported in part name their names here; a module re-exported whole adds its own __all__.
-__all__ = [
+_OWN_ALL = [
     # atomic writes
     "atomic_write_bytes",
     "atomic_write_text",
@@ -65,9 +73,55 @@ __all__ = [
     "check_executor",
     "open_executor",
 ]
-__all__ += schemas.__all__
-__all__ += shards.__all__
-__all__ += manifest.__all__
-__all__ += validate.__all__
-__all__ += datasets.__all__
-__all__ += lock.__all__  # one writer per folder
+_WHOLE = ("schemas", "shards", "manifest", "validate", "datasets", "lock")  # lock: one writer per folder
+
+
+def __getattr__(name: str) -> Any:
+    if name == "__all__":
+        names = list(_OWN_ALL)
+        for module in _WHOLE:
+            names += importlib.import_module(f"{__name__}.{module}").__all__
+        value: Any = names
+    elif name in _MODULE_OF:
+        value = getattr(importlib.import_module(f"{__name__}.{_MODULE_OF[name]}"), name)
+    elif name.startswith("__"):  # a dunder lookup (pickle, inspect, pytest): never a submodule
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    else:
+        try:
+            value = importlib.import_module(f"{__name__}.{name}")  # a submodule: data_manifests.storage
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_MODULE_OF, *_EXPORTS})
+
+
+if TYPE_CHECKING:  # what type checkers and IDEs see; at run time __getattr__ imports on first use
+    from . import datasets, lock, manifest, schemas, shards, validate
+    from .atomic import atomic_write_bytes, atomic_write_text, fsync_dir
+    from .datasets import (
+        DatasetDefinition, DatasetDefinitionError, assign_split, list_dataset_definitions,
+        load_dataset_definition, split_unit_value,
+    )
+    from .executor import EXECUTORS, ExecutorConfig, ExecutorError, TaskFailure, check_executor, open_executor
+    from .lock import LOCK_NAME, FolderLock, FolderLockedError, LockHolder, hold_folder_lock, read_lock
+    from .manifest import (
+        MANIFEST_NAME, MANIFEST_VERSION, STATUS_COMPLETE, STATUS_IN_PROGRESS, Manifest, ManifestError,
+        canonical_json, check_json_schema, config_hash, manifest_schema, next_shard_index, recover_shards,
+    )
+    from .opener import Dataset, DatasetError, open_dataset
+    from .schemas import (
+        LATENT_KINDS, SDF_SAMPLES, SDF_SCHEMA, latent_schema, latents_kind, KIND_KEY, REQUIRED_SWEEP_COLUMNS,
+        SWEEP_SCHEMA, SWEEPS, VERSION_KEY, ShardKind, schema_metadata, shard_kind,
+    )
+    from .shards import (
+        DEFAULT_MAX_BYTES, DEFAULT_MAX_ROWS, DEFAULT_ROW_GROUP_SIZE, ShardInfo, ShardWriter, conform_table,
+        sha256_file, shard_name,
+    )
+    from .storage import Storage, StorageError, is_url, open_storage, write_bytes_atomic, write_json_atomic
+    from .validate import CHECKS, ERROR, WARNING, Issue, ValidationReport, validate_dataset

@@ -38,10 +38,12 @@ from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.parquet as pq
+
+if TYPE_CHECKING:
+    import pyarrow.parquet as pq
 
 from .manifest import MANIFEST_NAME, STATUS_COMPLETE, Manifest, ManifestError, member_name
 from .schemas import KIND_KEY, VERSION_KEY, ShardKind, latents_kind, shard_kind
@@ -207,6 +209,8 @@ class Dataset:
                              "(the file is corrupt or was changed after it was written)", shard=name)
         if digest is not None:
             self._hashed.add(name)
+        import pyarrow.parquet as pq  # here: importing the opener (e.g. for a command's --help) stays cheap
+
         try:
             return pq.ParquetFile(pa.BufferReader(data)) if data is not None else self.store.parquet_file(name)
         except (OSError, pa.ArrowException) as exc:
@@ -230,6 +234,8 @@ class Dataset:
 
     def _check_rows(self, ids: pa.ChunkedArray | pa.Array, info: ShardInfo) -> None:
         """The shard's instance ids against the manifest's keys (and its sweeps per instance)."""
+        import pyarrow.compute as pc
+
         name = member_name(info.path)
         if info.keys or info.rows == 0:
             problem = keys_problem([str(k) for k in pc.unique(ids).to_pylist()], info)

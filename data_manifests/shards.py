@@ -27,8 +27,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from .schemas import ShardKind
 from .storage import Location, open_storage
@@ -346,6 +344,9 @@ class ShardWriter:
         self._closed = True
 
     def _flush(self) -> ShardInfo:
+        import pyarrow.compute as pc  # here: importing the data layer (e.g. for a command's --help) stays cheap
+        import pyarrow.parquet as pq
+
         table = pa.concat_tables(self._buffer).combine_chunks()
         table = table.replace_schema_metadata(self._schema.metadata)
         self._buffer.clear()

@@ -36,10 +36,12 @@ import re
 import shutil
 from abc import ABC, abstractmethod
 from pathlib import Path, PurePosixPath
-from typing import Union
+from typing import TYPE_CHECKING, Union
 
 import pyarrow as pa
-import pyarrow.parquet as pq
+
+if TYPE_CHECKING:
+    import pyarrow.parquet as pq
 
 from .atomic import atomic_write_bytes, fsync_dir, put_object_atomic
 
@@ -205,10 +207,14 @@ class Storage(ABC):
 
     def parquet_file(self, name: str) -> pq.ParquetFile:
         """A :class:`pyarrow.parquet.ParquetFile` of a member."""
+        import pyarrow.parquet as pq  # here: importing the data layer stays cheap
+
         return pq.ParquetFile(self.open_input(name))
 
     def read_table(self, name: str, columns: list[str] | None = None) -> pa.Table:
         """A Parquet member as a table (only ``columns`` when given)."""
+        import pyarrow.parquet as pq
+
         return pq.read_table(self.open_input(name), columns=columns)
 
     def __repr__(self) -> str:
@@ -283,9 +289,13 @@ class LocalStorage(Storage):
         fsync_dir(self.root)
 
     def parquet_file(self, name: str) -> pq.ParquetFile:
+        import pyarrow.parquet as pq
+
         return pq.ParquetFile(self.root / name)
 
     def read_table(self, name: str, columns: list[str] | None = None) -> pa.Table:
+        import pyarrow.parquet as pq
+
         return pq.read_table(self.root / name, columns=columns)
 
 
@@ -440,6 +450,8 @@ def split_member(location: Location) -> tuple[Storage, str]:
 
 def read_table(location: Location, columns: list[str] | None = None) -> pa.Table:
     """A Parquet file (local path or URL) as a table; locally the same call as ``pq.read_table``."""
+    import pyarrow.parquet as pq
+
     if not is_url(location):
         return pq.read_table(location, columns=columns)
     store, name = split_member(location)
@@ -448,6 +460,8 @@ def read_table(location: Location, columns: list[str] | None = None) -> pa.Table
 
 def read_schema(location: Location) -> pa.Schema:
     """The Arrow schema (with metadata) of a Parquet file (local path or URL)."""
+    import pyarrow.parquet as pq
+
     if not is_url(location):
         return pq.read_schema(location)
     store, name = split_member(location)
@@ -494,6 +508,8 @@ def write_json_atomic(location: Location, obj: object, *, indent: int | None = 2
 
 def parquet_file(location: Location) -> pq.ParquetFile:
     """A :class:`pyarrow.parquet.ParquetFile` of a file (local path or URL)."""
+    import pyarrow.parquet as pq
+
     if not is_url(location):
         return pq.ParquetFile(location)
     store, name = split_member(location)

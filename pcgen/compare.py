@@ -60,7 +60,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from data_manifests.opener import open_dataset
 from data_manifests.storage import Location, write_bytes_atomic
@@ -230,6 +229,8 @@ def _values(col: pa.ChunkedArray | pa.Array) -> tuple[np.ndarray, np.ndarray]:
 
 def read_sweeps(folder: Location) -> tuple[dict[tuple[str, int], SweepCloud], dict]:
     """Every sweep of a sweep folder (verifying opener) by ``(instance_id, sweep_index)``, in metres."""
+    import pyarrow.compute as pc  # here: the pcgen command line imports this module at start-up
+
     dataset = open_dataset(folder, "sweeps")
     names = [c for c in READ_COLUMNS if c in dataset.kind.schema.names]
     table = dataset.read_table(names)

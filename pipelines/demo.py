@@ -6,14 +6,6 @@ import logging
 import time
 from pathlib import Path
 
-from rich.console import Console
-
-from data_manifests import assign_split, load_dataset_definition, validate_dataset
-from pcgen.job import render_dataset
-from pcgen.meshes.sources import resolve_meshes
-from pcgen.preview import preview_dataset
-from pipelines.context import render_config
-
 __all__ = ["run_demo"]
 
 log = logging.getLogger(__name__)
@@ -25,6 +17,15 @@ def run_demo(out: str | Path, dataset: str = "procedural_default", workers: int 
     The sweeps are rendered with the dataset definition's seed, as ``pipelines run`` renders them
     (:func:`pipelines.context.render_config`), so both give the same sweeps of one dataset.
     """
+    # Imported here: the command line reads run_demo's defaults at start-up (``--help`` stays cheap).
+    from rich.console import Console
+
+    from data_manifests import assign_split, load_dataset_definition, validate_dataset
+    from pcgen.job import render_dataset
+    from pcgen.meshes.sources import resolve_meshes
+    from pcgen.preview import preview_dataset
+    from pipelines.context import render_config
+
     console = Console(stderr=True)
     out = Path(out)
     definition = load_dataset_definition(dataset)

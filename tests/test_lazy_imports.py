@@ -1,0 +1,122 @@
+"""Lazy imports: a command loads only what it uses (issue 15).
+
+Each command runs in a fresh interpreter, through its entry point (``pcgen.cli:main`` and
+``mvdeepsdf.cli:main`` as the installed scripts call them, ``python -m pipelines``); a small wrapper
+records ``sys.modules`` when the command has finished. The checks are on the modules loaded, never
+on time (``benchmarks/bench_cli_startup.py`` prints the wall times). ``test_layering.py`` checks
+the other side for pcgen: that it works with torch unavailable.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# argv[1]: "module:function" (an entry point) or "module" (run as ``python -m module``); argv[2]: the
+# JSON file written at the end; the rest: the command's arguments.
+_WRAPPER = r"""
+import importlib, json, runpy, sys
+target, record, *args = sys.argv[1:]
+module, _, function = target.partition(":")
+sys.argv = [module, *args]
+try:
+    if function:
+        getattr(importlib.import_module(module), function)()
+    else:
+        runpy.run_module(module, run_name="__main__", alter_sys=True)
+    code = 0
+except SystemExit as exc:
+    code = 0 if exc.code is None else exc.code
+with open(record, "w") as f:
+    json.dump({"code": code, "modules": sorted(sys.modules)}, f)
+"""
+
+PCGEN, MVDEEPSDF, PIPELINES = "pcgen.cli:main", "mvdeepsdf.cli:main", "pipelines"
+
+HEAVY = ("torch", "open3d", "trimesh", "matplotlib", "scipy", "manifold3d", "embreex", "igl", "dash", "plotly")
+"""Never loaded by a command that only prints help, lists presets or validates a folder."""
+
+
+def loaded(tmp_path: Path, target: str, *args: str) -> set[str]:
+    """The modules in ``sys.modules`` after ``target`` ran with ``args`` in a fresh interpreter (which exited 0)."""
+    record = tmp_path / "modules.json"
+    out = subprocess.run([sys.executable, "-c", _WRAPPER, target, str(record), *args], capture_output=True,
+                         text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(record.read_text())
+    assert result["code"] == 0, f"{target} {' '.join(args)} exited {result['code']}:\n{out.stdout}\n{out.stderr}"
+    assert out.stdout.strip(), "the command printed nothing"
+    return set(result["modules"])
+
+
+def heavy_in(modules: set[str], names=HEAVY) -> list[str]:
+    """The packages of ``names`` that ``modules`` holds (a package counts with any of its submodules)."""
+    return sorted({m.split(".")[0] for m in modules} & set(names))
+
+
+@pytest.fixture(scope="module")
+def sweeps(tmp_path_factory) -> Path:
+    """A small sweep folder written by ``pcgen render`` (one procedural vehicle, one sweep)."""
+    out = tmp_path_factory.mktemp("lazy") / "sweeps"
+    run = subprocess.run([sys.executable, "-m", "pcgen.cli", "render", "--out", str(out), "--meshes", "procedural:1",
+                          "--sweeps", "1"], capture_output=True, text=True, cwd=ROOT)
+    assert run.returncode == 0, run.stderr
+    return out
+
+
+@pytest.mark.parametrize("args", [["--help"], ["lidars"]], ids=" ".join)
+def test_pcgen_help_and_lidars_load_no_heavy_module(tmp_path, args):
+    modules = loaded(tmp_path, PCGEN, *args)
+    assert not heavy_in(modules), f"pcgen {' '.join(args)} loads {heavy_in(modules)}"
+    # The data layer's Parquet and compute modules load with the first shard read or written, not at start-up.
+    early = sorted({"pyarrow.parquet", "pyarrow.compute"} & modules)
+    assert not early, f"pcgen {' '.join(args)} loads {early}"
+
+
+def test_pcgen_validate_loads_no_heavy_module(tmp_path, sweeps):
+    modules = loaded(tmp_path, PCGEN, "validate", str(sweeps))
+    assert not heavy_in(modules), f"pcgen validate loads {heavy_in(modules)}"
+    assert "data_manifests.validate" in modules  # it did validate
+
+
+def test_mvdeepsdf_help_loads_no_array_library(tmp_path):
+    """``mvdeepsdf --help`` needs typer and the exit-code rule only: no torch, and not even numpy or pyarrow."""
+    modules = loaded(tmp_path, MVDEEPSDF, "--help")
+    assert not heavy_in(modules, (*HEAVY, "numpy", "pyarrow")), heavy_in(modules, (*HEAVY, "numpy", "pyarrow"))
+
+
+def test_pipelines_help_loads_no_renderer_or_plotting(tmp_path):
+    modules = loaded(tmp_path, PIPELINES, "--help")
+    assert not heavy_in(modules, tuple(h for h in HEAVY if h != "torch")), heavy_in(modules)
+
+
+@pytest.mark.xfail(strict=True, reason="pipelines.cli imports pipelines.real_study (DEFAULT_VARIANTS, an option default), "
+                   "which imports pipelines.presets; its module-level PipelineConfig presets run __post_init__, which "
+                   "imports mvdeepsdf.setnet.network (torch) for MV_VARIANTS")
+def test_pipelines_help_loads_no_torch(tmp_path):
+    modules = loaded(tmp_path, PIPELINES, "--help")
+    assert "torch" not in heavy_in(modules)
+
+
+def test_lazy_package_namespaces_resolve_every_name():
+    """data_manifests and pipelines re-export their names on first use (PEP 562): each listed name resolves,
+    and ``import *`` still gives all of them."""
+    import data_manifests
+    import pipelines
+
+    for package in (data_manifests, pipelines):
+        names = package.__all__
+        assert names and all(getattr(package, n) is not None for n in names), package.__name__
+        namespace: dict = {}
+        exec(f"from {package.__name__} import *", namespace)
+        assert set(names) <= set(namespace), package.__name__
+        assert set(names) <= set(dir(package)), package.__name__
+    assert data_manifests.storage.__name__ == "data_manifests.storage"  # a submodule, as before
+    with pytest.raises(AttributeError):
+        data_manifests.no_such_name
