@@ -14,6 +14,7 @@ from rich.table import Table
 
 import pcgen.compare
 import pcgen.extract.job
+import pcgen.fit_sensor
 import pcgen.job
 import pcgen.meshes.sources
 import pcgen.sdf.job
@@ -501,6 +502,56 @@ def compare(
                   f"{num(s['nn_sim_to_real_m_mean'])} m, real->sim {num(s['nn_real_to_sim_m_mean'])} m", highlight=False)
     console.print(f"wrote {out.rstrip('/')}/{{sweeps.csv,summary.json,report.md}} and {len(s['figures'])} figures", highlight=False)
     exit_job(s["sweeps"], s["unmatched"]["count"], "sweep", out, "summary.json")
+
+
+@app.command("fit-sensor")
+def fit_sensor(
+    real: Annotated[str, typer.Argument(help="Real sweep folder (pcgen extract output) the replayed sweeps should match.")],
+    meshes: Annotated[str, typer.Option("--meshes", help="Meshes to replay on: a folder of <instance_id>.ply (pcgen meshes match output) or any mesh source.")],
+    out: Annotated[Path, typer.Option("--out", help="Sensor TOML to write (use it as --lidar FILE).")],
+    lidar: Annotated[str, typer.Option(help="Starting sensor (preset or file): its beams, range and FPA are kept, its drop and noise are where the search starts.")] = config_default(pcgen.fit_sensor.FitSensorConfig, "lidar"),
+    report: Annotated[Optional[Path], typer.Option("--report", help="JSON report (default: --out with suffix .json).")] = None,
+    fit_fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help="Share of the vehicles (by sha256 of the instance id) fitted on; the rest are held out.")] = config_default(pcgen.fit_sensor.FitSensorConfig, "fit_fraction"),
+    seed: Annotated[int, typer.Option(help="Seed of the replay's phases and noise and drop streams.")] = config_default(pcgen.fit_sensor.FitSensorConfig, "seed"),
+    keep_columns: Annotated[bool, typer.Option("--keep-columns", help="Keep the sensor's columns instead of measuring them from the real azimuth step.")] = not config_default(pcgen.fit_sensor.FitSensorConfig, "fit_columns"),
+    passes: Annotated[int, typer.Option(min=1, help="Most coordinate-descent passes.")] = config_default(pcgen.fit_sensor.FitSensorConfig, "passes"),
+    alpha: Annotated[float, typer.Option(min=0.0, help="DCD alpha per metre (as pcgen compare).")] = config_default(pcgen.fit_sensor.FitSensorConfig, "alpha_per_m"),
+) -> None:
+    """Fit the parametric ray drop ([drop]) and range noise of a sensor so that pose-replayed sweeps of REAL
+    match the real ones (columns measured first), on a hash split of the vehicles; writes the sensor TOML and
+    a JSON report of before / after on the fit and held-out vehicles (docs/real-data.md).
+
+    Exit code 0: fitted on every vehicle; 1: some vehicles could not be replayed (listed in the report); 2: nothing fitted."""
+    check_output_file(out, "--out")
+    report_path = report if report is not None else out.with_suffix(".json")
+    check_output_file(report_path, "--report")
+    from data_manifests.opener import DatasetError
+    from pcgen.fit_sensor import FitError, FitSensorConfig
+    from pcgen.fit_sensor import fit_sensor as run_fit
+    from pcgen.meshes.sources import MeshError
+
+    config = FitSensorConfig(lidar=lidar, fit_fraction=fit_fraction, seed=seed, fit_columns=not keep_columns, passes=passes,
+                             alpha_per_m=alpha)
+    try:
+        r = run_fit(real, meshes, out, config, report_path,
+                    on_progress=lambda n, name, params, obj: console.print(f"pass {n + 1} {name}: objective {obj:.4f}", highlight=False))
+    except (DatasetError, MeshError, FitError) as exc:
+        _fail(str(exc))
+
+    def line(group: str, label: str) -> str:
+        b, a = r["before"][group], r["after"][group]
+        if b is None or a is None:
+            return f"{label}: none"
+        return (f"{label} ({a['sweeps']} sweeps): median sim/real {b['median_count_ratio']:.2f} -> {a['median_count_ratio']:.2f}, "
+                f"median |ln ratio| {b['median_abs_log_count_ratio']:.3f} -> {a['median_abs_log_count_ratio']:.3f}, "
+                f"DCD {b['dcd_mean']:.3f} -> {a['dcd_mean']:.3f}")
+    f = r["fitted"]
+    console.print(f"fitted: columns {f['columns']}, drop base {f['base_rate']:g}, grazing {f['grazing_rate']:g} from "
+                  f"{f['grazing_start_deg']:g} deg, far {f['far_rate']:g}; noise {f['range_noise_m']:g} m", highlight=False)
+    console.print(line("fit", "fit"), highlight=False)
+    console.print(line("held_out", "held out"), highlight=False)
+    console.print(f"wrote {out} and {report_path}", highlight=False)
+    exit_job(len(r["split"]["fit"]) + len(r["split"]["held_out"]) - len(r["failures"]), len(r["failures"]), "vehicle", out, str(report_path))
 
 
 @meshes_app.command("match")

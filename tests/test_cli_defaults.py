@@ -35,6 +35,7 @@ from mvdeepsdf.decoder.train import TRAIN_PRESETS, TrainDecoderConfig, train_dec
 from mvdeepsdf.setnet.train import TrainMVConfig, train_mv
 from pcgen import cli as pcgen_cli
 from pcgen.compare import CompareConfig
+from pcgen.fit_sensor import FitSensorConfig
 from pcgen.extract.config import ExtractConfig
 from pcgen.extract.job import extract_dataset
 from pcgen.job import render_dataset
@@ -139,6 +140,12 @@ FIELDS: dict[tuple[str, str, str], Field] = {
         ("compare", "no_ring_offset"): Field(CompareConfig, "ring_offset", operator.not_),
         ("compare", "figure_sweeps"): Field(CompareConfig, "figure_sweeps"),
         ("compare", "no_figures"): Field(CompareConfig, "figures", operator.not_),
+        ("fit-sensor", "lidar"): Field(FitSensorConfig, "lidar"),
+        ("fit-sensor", "fit_fraction"): Field(FitSensorConfig, "fit_fraction"),
+        ("fit-sensor", "seed"): Field(FitSensorConfig, "seed"),
+        ("fit-sensor", "keep_columns"): Field(FitSensorConfig, "fit_columns", operator.not_),
+        ("fit-sensor", "passes"): Field(FitSensorConfig, "passes"),
+        ("fit-sensor", "alpha"): Field(FitSensorConfig, "alpha_per_m"),
     }.items()
 } | {
     ("mvdeepsdf", *key): value
@@ -236,6 +243,7 @@ CLI_ONLY: dict[tuple[str, str], set[str]] = {
     ("pcgen", "extract"): {"fmt", "verbose"},
     ("pcgen", "validate"): {"as_json"},
     ("pcgen", "preview"): {"png"},
+    ("pcgen", "fit-sensor"): {"report"},
     ("pcgen", "meshes list"): {"forward", "up"},
     ("pcgen", "meshes export"): {"forward", "up"},
     ("mvdeepsdf", "fit-latents"): {"threads", "verbose"},

@@ -1,0 +1,521 @@
+"""``pcgen fit-sensor REAL --meshes SOURCE --lidar kitti --out fitted.toml``: fit the parametric drop and the
+range noise of a sensor so that pose-replayed sweeps match real ones.
+
+What is fitted: the ``[drop]`` section of the sensor (``base_rate``, ``grazing_start_deg``,
+``grazing_rate``, ``far_rate``: :class:`pcgen.lidar.DropModel`) and ``range_noise_m``. Before that,
+unless ``fit_columns`` is off, the number of ``columns`` is *measured*: the median azimuth step
+between neighbouring returns of one ring of the real sweeps (:func:`pcgen.compare.azimuth_steps_deg`),
+``columns = 360 / step`` rounded to a multiple of :data:`COLUMN_ROUNDING` (KITTI's HDL-64E at 10 Hz:
+0.18 deg, 2000 columns, where the ``kitti`` preset says 4000; a drop model asked to absorb a
+factor 2 of density would be fitted to the wrong thing). Everything else (beams, max range, FPA) is
+the ``--lidar`` sensor's.
+
+How: the vehicles of ``REAL`` are split by the sha256 of their instance id (sorted by it, the first
+``fit_fraction`` of them, at least one, are the *fit* set, the rest *held out*; both lists are in the
+report). Every sweep is replayed as ``pcgen render --poses REAL --meshes SOURCE`` replays it
+(:mod:`pcgen.replay`: the sensor at the row's ``sensor_origin``, the row's ``metres_per_unit``, the row's
+azimuth phase or the one drawn from ``(seed, instance id)``, culled to the mesh's box), cast once
+without noise and drop; range noise and drop are then applied exactly as the renderer applies them
+(:func:`pcgen.scan.scan_sweeps`: the per-sweep stream ``noise/<sweep_index>`` gives one normal and
+one uniform number per return, the normal moves the return along its beam by ``range_noise_m``,
+the uniform keeps it when below the keep probability), so every candidate is the replay that
+sensor would write, at the cost of a few array operations. The objective over the fit sweeps is::
+
+    J = median_s |ln((n_sim + 1) / (n_real + 1))| + W_DCD * mean_s DCD_s + W_ROUGH * |ln(rough_sim / rough_real)|
+
+with DCD the density-aware Chamfer distance of :mod:`pcgen.compare` (metres, alpha per metre) and
+``rough`` the median absolute second difference of the range along a ring (consecutive returns one
+column apart, pooled over the sweeps, :func:`ring_roughness_m`): on smooth surfaces it is the
+range noise (times about 1.65 for Gaussian noise), which counts and DCD barely see. The search is
+coordinate descent over fixed grids (:data:`GRIDS`), starting from the ``--lidar`` values, over
+``grazing_start_deg``, ``grazing_rate``, ``far_rate`` and ``range_noise_m`` in turn, each set to its
+best grid value (ties keep the current value, else the smallest), until a pass changes nothing or
+``passes`` are done. The base rate is *profiled*: for every candidate it is the grid value that best
+matches the counts (the count term alone; exact and cheap, one sort per sweep), since base and far
+drop trade against each other along a ridge that plain coordinate descent climbs slowly.
+Deterministic (the streams come from ``seed``).
+
+Writes the sensor as an ordinary TOML file (``--lidar fitted.toml`` reads it; every field
+commented) and a JSON report (``report``, default beside it with suffix ``.json``): the split, the
+start and fitted values, the measured column step, every pass, and before / after on the fit and the
+held-out vehicles (median count ratio, median |ln ratio|, mean DCD, roughness). Vehicles without a
+mesh or whose sweeps all miss it are left out and listed (``failures``).
+
+No torch, no mvdeepsdf (nearest neighbours: ``scipy.spatial.cKDTree`` through :mod:`pcgen.compare`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from data_manifests.storage import Location, write_bytes_atomic
+from pcgen.compare import ALPHA_PER_M, azimuth_steps_deg, dcd_from_neighbours, elevation_deg, estimate_rings, read_sweeps
+from pcgen.lidar import DropModel, LidarConfig, SensorConfigError, resolve_lidar
+
+__all__ = ["FitSensorConfig", "FitError", "GRIDS", "PARAMETERS", "COLUMN_ROUNDING", "split_instances",
+           "ring_roughness_m", "sensor_toml", "fit_sensor"]
+
+PARAMETERS = ("base_rate", "grazing_start_deg", "grazing_rate", "far_rate", "range_noise_m")
+"""The fitted parameters."""
+SEARCHED = PARAMETERS[1:]
+"""The parameters of the coordinate descent, in its order; ``base_rate`` is profiled: for every candidate,
+the base rate of its grid that best matches the counts (:func:`_profile_base`)."""
+GRIDS: dict[str, tuple[float, ...]] = {
+    "base_rate": tuple(round(0.02 * k, 2) for k in range(41)),            # 0 .. 0.8
+    "grazing_start_deg": tuple(float(v) for v in range(40, 90, 5)),       # 40 .. 85
+    "grazing_rate": tuple(round(0.1 * k, 1) for k in range(11)),          # 0 .. 1
+    "far_rate": tuple(round(0.1 * k, 1) for k in range(11)),              # 0 .. 1
+    "range_noise_m": (0.0, 0.005, 0.01, 0.015, 0.02, 0.025, 0.03, 0.04, 0.05, 0.06, 0.08),
+}
+"""The values each parameter may take (the search's resolution)."""
+COLUMN_ROUNDING = 10
+"""Measured columns are rounded to a multiple of this."""
+W_DCD = 1.0
+W_ROUGH = 0.5
+DCD_SWEEPS = 64
+"""The objective's DCD term is the mean over at most this many fit sweeps (evenly spread); reports use all."""
+
+
+class FitError(ValueError):
+    """Nothing to fit (no usable vehicle, a bad sensor or fraction): one line, exit 2."""
+
+
+@dataclass(frozen=True)
+class FitSensorConfig:
+    """Everything besides the folders and meshes that decides the fit."""
+
+    lidar: str = "kitti"
+    """The starting sensor (preset or file): its beams, range and FPA are kept, its drop and noise are the start."""
+    fit_fraction: float = 0.5
+    """Share of the vehicles (by the sha256 of the instance id) in the fit set; the rest are held out."""
+    seed: int = 0
+    """Seed of the replay's phases (rows without one) and of the noise and drop streams."""
+    fit_columns: bool = True
+    """Measure ``columns`` from the real azimuth step first (False: keep the sensor's)."""
+    passes: int = 3
+    """Most coordinate-descent passes."""
+    alpha_per_m: float = ALPHA_PER_M
+    """DCD alpha, per metre."""
+
+
+# -- the split -------------------------------------------------------------------------------------------
+def _hash(iid: str) -> str:
+    return hashlib.sha256(iid.encode()).hexdigest()
+
+
+def split_instances(ids: list[str], fraction: float) -> tuple[list[str], list[str]]:
+    """(fit, held out): the ids sorted by sha256, the first ``max(1, round(fraction * n))`` fit; each list sorted."""
+    ranked = sorted(set(ids), key=lambda i: (_hash(i), i))
+    k = min(len(ranked), max(1, int(round(fraction * len(ranked)))))
+    return sorted(ranked[:k]), sorted(ranked[k:])
+
+
+# -- statistics ------------------------------------------------------------------------------------------
+def _sorted_second_differences(ring: np.ndarray, az: np.ndarray, x: np.ndarray, step_deg: float) -> np.ndarray:
+    """|x[i-1] - 2 x[i] + x[i+1]| over consecutive returns of one ring, the arrays sorted by (ring, azimuth),
+    where both azimuth gaps are positive and below 1.5 ``step_deg``."""
+    if len(x) < 3:
+        return np.zeros(0)
+    gap, same = np.diff(az), np.diff(ring) == 0
+    good = same & (gap > 1e-6) & (gap < 1.5 * step_deg)
+    ok = good[:-1] & good[1:]
+    return np.abs(x[:-2] - 2.0 * x[1:-1] + x[2:])[ok]
+
+
+def _azimuth_deg(points: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    d = points - origin[None]
+    return np.degrees(np.arctan2(d[:, 1], d[:, 0]))
+
+
+def _ring_second_differences(points: np.ndarray, origin: np.ndarray, ring: np.ndarray, step_deg: float) -> np.ndarray:
+    """|second difference of range| (metres) over consecutive returns of a ring whose azimuth gaps are both
+    below 1.5 steps."""
+    az = _azimuth_deg(points, origin)
+    order = np.lexsort((az, ring))
+    rng = np.linalg.norm(points - origin[None], axis=1)
+    return _sorted_second_differences(ring[order], az[order], rng[order], step_deg)
+
+
+def ring_roughness_m(clouds: list[tuple[np.ndarray, np.ndarray, np.ndarray]], step_deg: float) -> float:
+    """Median |second difference of the range| along rings, metres, pooled over ``clouds`` of
+    (points (N, 3) m, origin (3,) m, ring (N,)); NaN without any triple."""
+    values = [_ring_second_differences(p, o, r, step_deg) for p, o, r in clouds if len(p) >= 3]
+    v = np.concatenate(values) if values else np.zeros(0)
+    return float(np.median(v)) if len(v) else math.nan
+
+
+# -- replay once, then noise and drop per candidate ------------------------------------------------------
+@dataclass
+class _Sweep:
+    key: tuple[str, int]
+    mpu: float
+    origin_u: np.ndarray
+    """(3,) sensor origin, canonical units."""
+    unit: np.ndarray
+    """(N, 3) unit vectors from the origin to the noise-free returns."""
+    range_u: np.ndarray
+    """(N,) noise-free ranges, canonical units."""
+    incidence: np.ndarray
+    ring: np.ndarray
+    normal: np.ndarray
+    """(N,) the stream's standard normal numbers (range noise)."""
+    uniform: np.ndarray
+    """(N,) the stream's uniform numbers (drop)."""
+    order: np.ndarray
+    """Indices of the returns sorted by (ring, azimuth)."""
+    az: np.ndarray
+    """(N,) azimuth of each return from the origin, degrees (range noise does not change it)."""
+    real_points: np.ndarray
+    """(M, 3) metres."""
+    real_origin: np.ndarray
+    real_tree: Any
+
+
+def _cast(items, lidar: LidarConfig, seed: int, real: dict, failures: list[dict]) -> dict[str, list[_Sweep]]:
+    """Noise-free replay of every item's sweeps with their streams (one list of sweeps per instance)."""
+    from pcgen.meshes.sources import MeshError, load_mesh
+    from pcgen.raycast import make_caster
+    from pcgen.scan import scan_sweeps
+    from pcgen.seeding import instance_rng
+    from scipy.spatial import cKDTree
+
+    clean = lidar.without_noise()
+    out: dict[str, list[_Sweep]] = {}
+    for item in items:
+        iid = item.instance_id
+        if item.problem is not None or item.mesh is None:
+            failures.append({"instance_id": iid, "reason": item.problem or "no mesh"})
+            continue
+        scales = sorted({p.metres_per_unit for p in item.poses})
+        if len(scales) != 1 or not scales[0] > 0:
+            failures.append({"instance_id": iid, "reason": f"its rows give metres_per_unit {scales}; need one positive value"})
+            continue
+        try:
+            loaded = load_mesh(item.mesh)
+        except MeshError as exc:
+            failures.append({"instance_id": iid, "reason": str(exc)})
+            continue
+        mpu = scales[0]
+        mesh = dataclasses.replace(loaded.mesh, metres_per_unit=mpu)
+        drawn = instance_rng(seed, iid, "phase").uniform(0.0, 360.0, len(item.poses))
+        phases = [p.phase_deg if p.phase_deg is not None else float(d) for p, d in zip(item.poses, drawn)]
+        origins = [np.asarray(p.origin, np.float64) for p in item.poses]
+        caster = make_caster(mesh.vertices, mesh.faces, "open3d")
+        scans = scan_sweeps(caster, clean, origins, phases, mpu, [None] * len(origins), mesh.bounds)
+        if not any(len(s) for s in scans):
+            failures.append({"instance_id": iid, "reason": f"all {len(scans)} replayed sweeps have 0 points"})
+            continue
+        sweeps = []
+        for p, origin, scan in zip(item.poses, origins, scans):
+            key = (iid, p.sweep_index)
+            if key not in real:
+                continue
+            rng = instance_rng(seed, iid, f"noise/{p.sweep_index}")
+            n = len(scan)
+            normal, uniform = rng.standard_normal(n), rng.random(n)  # the order scan._finish draws them
+            pts = scan.points.astype(np.float64)
+            rng_u = np.linalg.norm(pts - origin[None], axis=1)
+            unit = (pts - origin[None]) / np.maximum(rng_u, 1e-12)[:, None]
+            r = real[key]
+            ring = scan.ring.astype(np.int64)
+            az = _azimuth_deg(pts, origin)
+            sweeps.append(_Sweep(key, mpu, origin, unit, rng_u, scan.incidence_deg.astype(np.float64), ring,
+                                 normal, uniform, np.lexsort((az, ring)), az, r.points, r.origin,
+                                 cKDTree(r.points) if len(r.points) else None))
+        out[iid] = sweeps
+    return out
+
+
+def _simulate(s: _Sweep, lidar: LidarConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(kept mask, ranges in canonical units, points in metres of the kept returns) of one sweep under
+    ``lidar``'s noise and drop (the renderer's arithmetic)."""
+    rng_u = s.range_u
+    if lidar.range_noise_m > 0:
+        rng_u = np.maximum(rng_u + s.normal * (lidar.range_noise_m / s.mpu), 0.0)
+    keep = np.ones(len(rng_u), bool)
+    if not lidar.drop.is_off:
+        keep = s.uniform < lidar.drop.keep_probability(s.incidence, rng_u * s.mpu, lidar.max_range_m)
+    pts = (s.origin_u[None] + s.unit[keep] * rng_u[keep][:, None]) * s.mpu
+    return keep, rng_u, pts
+
+
+def _profile_base(sweeps: list[_Sweep], lidar: LidarConfig) -> float:
+    """The base rate of :data:`GRIDS` that minimises the count term, the other parameters as in ``lidar``.
+
+    A return is kept when ``u < (1 - base) p`` (``p`` the keep probability without base drop), i.e. when
+    ``u / p < 1 - base``: the counts of every grid value come from one sort per sweep. Ties: the smallest rate.
+    """
+    grid = np.asarray(GRIDS["base_rate"], np.float64)
+    other = dataclasses.replace(lidar.drop, base_rate=0.0)
+    terms = []
+    for s in sweeps:
+        rng_u = s.range_u
+        if lidar.range_noise_m > 0:
+            rng_u = np.maximum(rng_u + s.normal * (lidar.range_noise_m / s.mpu), 0.0)
+        p = other.keep_probability(s.incidence, rng_u * s.mpu, lidar.max_range_m)
+        with np.errstate(divide="ignore"):
+            q = np.sort(np.where(p > 0, s.uniform / np.maximum(p, 1e-300), np.inf))
+        counts = np.searchsorted(q, 1.0 - grid, side="left")
+        terms.append(np.abs(np.log((counts + 1.0) / (len(s.real_points) + 1.0))))
+    score = np.median(np.stack(terms), axis=0)
+    return float(grid[int(np.flatnonzero(score <= score.min() + 1e-12)[0])])
+
+
+def _dcd_subset(n: int) -> set[int]:
+    """Indices of the sweeps the objective's DCD term uses: at most :data:`DCD_SWEEPS`, evenly spread."""
+    if n <= DCD_SWEEPS:
+        return set(range(n))
+    return {int(k) for k in np.linspace(0, n - 1, DCD_SWEEPS).round()}
+
+
+def _measure(sweeps: list[_Sweep], lidar: LidarConfig, alpha: float, real_rough: float, step_deg: float,
+             dcd_on: set[int] | None = None) -> dict:
+    """Counts, DCD (over ``dcd_on``, default all sweeps), roughness and the objective of ``sweeps`` under ``lidar``."""
+    from scipy.spatial import cKDTree
+
+    ratios, logs, smooth, dcds, second = [], [], [], [], []
+    for k, s in enumerate(sweeps):
+        keep, rng_u, pts = _simulate(s, lidar)
+        ns, nr = len(pts), len(s.real_points)
+        ratios.append(ns / nr if nr else math.inf)
+        logs.append(abs(math.log(ns / nr)) if ns and nr else math.inf)
+        smooth.append(abs(math.log((ns + 1) / (nr + 1))))
+        if dcd_on is None or k in dcd_on:
+            if ns and nr:
+                d_sr, i_sr = s.real_tree.query(pts, k=1)
+                d_rs, i_rs = cKDTree(pts).query(s.real_points, k=1)
+                dcds.append(dcd_from_neighbours(np.asarray(d_sr), np.asarray(i_sr), np.asarray(d_rs), np.asarray(i_rs), alpha))
+            else:
+                dcds.append(0.0 if ns == nr else 1.0)
+        o = s.order[keep[s.order]]
+        second.append(_sorted_second_differences(s.ring[o], s.az[o], rng_u[o] * s.mpu, step_deg))
+    v = np.concatenate(second) if second else np.zeros(0)
+    rough = float(np.median(v)) if len(v) else math.nan
+    rough_term = abs(math.log(rough / real_rough)) if rough > 0 and real_rough > 0 else 0.0
+    out = {
+        "sweeps": len(sweeps),
+        "median_count_ratio": float(np.median(ratios)) if ratios else None,
+        "median_abs_log_count_ratio": float(np.median(logs)) if logs else None,
+        "dcd_mean": float(np.mean(dcds)) if dcds else None,
+        "roughness_sim_m": rough if math.isfinite(rough) else None,
+        "roughness_real_m": real_rough if math.isfinite(real_rough) else None,
+    }
+    out["objective"] = (float(np.median(smooth)) + W_DCD * (out["dcd_mean"] or 0.0) + W_ROUGH * rough_term) if smooth else None
+    return out
+
+
+def _with(lidar: LidarConfig, name: str, value: float) -> LidarConfig:
+    if name == "range_noise_m":
+        return dataclasses.replace(lidar, range_noise_m=float(value))
+    return dataclasses.replace(lidar, drop=dataclasses.replace(lidar.drop, **{name: float(value)}))
+
+
+def _value(lidar: LidarConfig, name: str) -> float:
+    return float(lidar.range_noise_m if name == "range_noise_m" else getattr(lidar.drop, name))
+
+
+def _params(lidar: LidarConfig) -> dict[str, float]:
+    return {p: _value(lidar, p) for p in PARAMETERS}
+
+
+# -- the TOML --------------------------------------------------------------------------------------------
+def _toml_str(s: str) -> str:
+    return json.dumps(s)  # a JSON string is a TOML basic string
+
+
+def sensor_toml(lidar: LidarConfig, notes: dict) -> str:
+    """The sensor as a commented TOML file that :func:`pcgen.lidar.load_sensor_file` reads back to ``lidar``."""
+    incl = list(lidar.inclinations_deg)
+    rows = [", ".join(repr(float(v)) for v in incl[i:i + 8]) for i in range(0, len(incl), 8)]
+    d = lidar.drop
+    lines = [
+        f"# Fitted by `pcgen fit-sensor` ({notes['when']}) from the {notes['start']} sensor on {notes['real']}",
+        f"# with meshes {notes['meshes']}; fit vehicles: {notes['fit_count']}, held out: {notes['held_out_count']}",
+        f"# (report: {notes['report']}). Beams, max range and FPA are the {notes['start']} sensor's.",
+        f"name = {_toml_str(lidar.name)}",
+        f"description = {_toml_str(lidar.description)}",
+        f"kind = {_toml_str(lidar.kind)}",
+        f"columns = {lidar.columns}                 # azimuth steps per revolution; {notes['columns_note']}",
+        f"max_range_m = {lidar.max_range_m!r}            # returns beyond this are not recorded (from {notes['start']})",
+        f"range_noise_m = {lidar.range_noise_m!r}          # Gaussian range noise sigma, metres (fitted: ring roughness)",
+        f"beam_divergence_mrad = {lidar.beam_divergence_mrad!r}   # full cone angle of one beam (from {notes['start']})",
+        f"fpa_subrays = {lidar.fpa_subrays}               # First Peak Averaging sub-rays per beam (from {notes['start']})",
+        f"fpa_gap_m = {lidar.fpa_gap_m!r}               # sub-ray hits within this gap of the nearest form the first peak",
+        f"# beam inclinations, degrees, ring 0 first (from {notes['start']})",
+        "inclinations_deg = [",
+        *[f"    {r}," for r in rows],
+        "]",
+        "",
+        "[drop]                         # parametric ray drop, fitted by coordinate descent (pcgen/fit_sensor.py)",
+        f"base_rate = {d.base_rate!r}               # probability that any return is dropped",
+        f"grazing_start_deg = {d.grazing_start_deg!r}      # grazing drop grows quadratically from this incidence ...",
+        f"grazing_rate = {d.grazing_rate!r}            # ... to this drop probability at 90 deg incidence",
+        f"far_rate = {d.far_rate!r}                # drop probability at max_range_m (quadratic in range)",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+# -- the fit ---------------------------------------------------------------------------------------------
+def _real_step(real_sweeps: dict, table: np.ndarray, keys) -> float | None:
+    steps = []
+    for key in keys:
+        c = real_sweeps[key]
+        if len(c.points) < 5:
+            continue
+        ring = c.ring if len(c.ring) and np.all(c.ring >= 0) else estimate_rings(elevation_deg(c.points, c.origin), table)[0]
+        steps += azimuth_steps_deg(c.points, c.origin, ring)
+    return float(np.median(steps)) if steps else None
+
+
+def _real_rough(real_sweeps: dict, table: np.ndarray, keys, step_deg: float) -> float:
+    clouds = []
+    for key in keys:
+        c = real_sweeps[key]
+        if len(c.points) < 3:
+            continue
+        ring = c.ring if len(c.ring) and np.all(c.ring >= 0) else estimate_rings(elevation_deg(c.points, c.origin), table)[0]
+        clouds.append((c.points, c.origin, ring))
+    return ring_roughness_m(clouds, step_deg)
+
+
+def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorConfig = FitSensorConfig(),
+               report: str | Path | None = None, on_progress=None) -> dict:
+    """Fit the sensor (module docstring), write ``out`` (TOML) and ``report`` (JSON); returns the report.
+
+    Raises :class:`FitError` (nothing to fit), :class:`~data_manifests.opener.DatasetError` (bad folder),
+    :class:`~pcgen.meshes.sources.MeshError` (mesh source unusable)."""
+    from pcgen.replay import plan_replay
+
+    start_time = time.perf_counter()
+    if not 0.0 < config.fit_fraction <= 1.0:
+        raise FitError(f"--fit-fraction {config.fit_fraction}: give a share in (0, 1]")
+    try:
+        start = resolve_lidar(config.lidar)
+    except SensorConfigError as exc:
+        raise FitError(str(exc)) from exc
+    out = Path(out)
+    report_path = Path(report) if report is not None else out.with_suffix(".json")
+    real_sweeps, real_info = read_sweeps(real)
+    plan = plan_replay(real, meshes)
+    fit_ids, held_ids = split_instances([it.instance_id for it in plan.items], config.fit_fraction)
+    table = np.asarray(start.inclinations_deg, np.float64)
+    keys = {g: sorted(k for k in real_sweeps if k[0] in set(ids)) for g, ids in (("fit", fit_ids), ("held_out", held_ids))}
+
+    sensor = start
+    step_real = _real_step(real_sweeps, table, keys["fit"])
+    columns_note = f"from {start.name}"
+    if config.fit_columns and step_real:
+        columns = max(COLUMN_ROUNDING, int(round(360.0 / step_real / COLUMN_ROUNDING)) * COLUMN_ROUNDING)
+        columns_note = (f"measured: median azimuth step of the real fit sweeps {step_real:.4f} deg "
+                        f"(360 / step rounded to {COLUMN_ROUNDING}s; {start.name}: {start.columns})")
+        sensor = dataclasses.replace(sensor, columns=columns)
+    step_fit = sensor.azimuth_step_deg
+    failures: list[dict] = []
+    by_id = {it.instance_id: it for it in plan.items}
+    cast = _cast([by_id[i] for i in fit_ids + held_ids], sensor, config.seed, real_sweeps, failures)
+    groups = {g: [s for i in ids for s in cast.get(i, [])] for g, ids in (("fit", fit_ids), ("held_out", held_ids))}
+    if not groups["fit"]:
+        raise FitError(f"{real}: no fit vehicle could be replayed ({len(failures)} failures"
+                       + (f": {failures[0]['instance_id']}: {failures[0]['reason']}" if failures else "") + ")")
+    rough_real = {g: _real_rough(real_sweeps, table, [s.key for s in groups[g]], step_fit) for g in groups}
+
+    cache: dict[tuple, dict] = {}
+    dcd_subset = _dcd_subset(len(groups["fit"]))
+
+    def profiled(lidar: LidarConfig) -> LidarConfig:
+        return _with(lidar, "base_rate", _profile_base(groups["fit"], lidar))
+
+    def evaluate(lidar: LidarConfig) -> dict:
+        key = tuple(_params(lidar).values())
+        if key not in cache:
+            cache[key] = _measure(groups["fit"], lidar, config.alpha_per_m, rough_real["fit"], step_fit, dcd_subset)
+        return cache[key]
+
+    passes = []
+    objective_start = evaluate(sensor)["objective"]
+    current = profiled(sensor)
+    for n in range(config.passes):
+        changed = []
+        for name in SEARCHED:
+            now = _value(current, name)
+            grid = sorted(set(GRIDS[name]) | {now})
+            candidates = {v: profiled(_with(current, name, v)) for v in grid}
+            scored = [(evaluate(c)["objective"], v) for v, c in candidates.items()]
+            best_obj = min(o for o, _ in scored)
+            here = next(o for o, v in scored if v == now)
+            new = now if here <= best_obj + 1e-12 else min(v for o, v in scored if o <= best_obj + 1e-12)
+            before_base = current.drop.base_rate
+            current = candidates[new]
+            if new != now or current.drop.base_rate != before_base:
+                changed.append({"parameter": name, "from": now, "to": new, "base_rate": current.drop.base_rate,
+                                "objective": evaluate(current)["objective"]})
+            if on_progress is not None:
+                on_progress(n, name, _params(current), evaluate(current)["objective"])
+        passes.append({"pass": n + 1, "changes": changed, "objective": evaluate(current)["objective"],
+                       "parameters": _params(current)})
+        if not changed:
+            break
+    fitted = dataclasses.replace(current, name=out.stem, description=(
+        f"{start.name} fitted to {Path(str(real)).name} by pcgen fit-sensor: {sensor.columns} columns, "
+        f"drop {current.drop.base_rate:g}/{current.drop.grazing_rate:g} from {current.drop.grazing_start_deg:g} deg/"
+        f"{current.drop.far_rate:g}, noise {current.range_noise_m:g} m"))
+
+    def compare_all(lidar: LidarConfig) -> dict:
+        res = {}
+        for g in groups:
+            if groups[g]:
+                res[g] = _measure(groups[g], lidar, config.alpha_per_m, rough_real[g], step_fit)
+            else:
+                res[g] = None
+        return res
+
+    # "before" is the start sensor as it is (its own columns): replayed again when the columns changed
+    if sensor.columns != start.columns:
+        before_cast = _cast([by_id[i] for i in fit_ids + held_ids], start, config.seed, real_sweeps, [])
+        before_groups = {g: [s for i in ids for s in before_cast.get(i, [])] for g, ids in (("fit", fit_ids), ("held_out", held_ids))}
+        before = {g: (_measure(before_groups[g], start, config.alpha_per_m, rough_real[g], start.azimuth_step_deg)
+                      if before_groups[g] else None) for g in groups}
+        columns_only = compare_all(sensor)
+    else:
+        before, columns_only = compare_all(start), None
+    after = compare_all(fitted)
+
+    report_obj = {
+        "real": real_info,
+        "meshes": meshes,
+        "start_sensor": start.name,
+        "start": {"columns": start.columns, **_params(start)},
+        "fitted": {"columns": fitted.columns, **_params(fitted)},
+        "config": dataclasses.asdict(config),
+        "split": {"rule": f"vehicles sorted by sha256(instance_id); the first max(1, round({config.fit_fraction} * n)) fit, "
+                          "the rest held out", "fit": fit_ids, "held_out": held_ids},
+        "columns": {"measured_step_deg": step_real, "fitted": config.fit_columns},
+        "objective": {"formula": "median |ln((n_sim + 1) / (n_real + 1))| + W_DCD * mean DCD + W_ROUGH * |ln(rough_sim / rough_real)|",
+                      "W_DCD": W_DCD, "W_ROUGH": W_ROUGH, "dcd_sweeps": len(dcd_subset), "alpha_per_m": config.alpha_per_m, "grids": {k: list(v) for k, v in GRIDS.items()}},
+        "objective_start": objective_start,
+        "passes": passes,
+        "evaluations": len(cache),
+        "before": before,
+        "columns_only": columns_only,
+        "after": after,
+        "failures": failures,
+        "sensor_file": str(out),
+        "seconds": None,
+    }
+    notes = {"when": time.strftime("%Y-%m-%d"), "start": start.name, "real": real_info["location"], "meshes": meshes,
+             "fit_count": len(fit_ids), "held_out_count": len(held_ids), "report": report_path.name,
+             "columns_note": columns_note}
+    text = sensor_toml(fitted, notes)
+    write_bytes_atomic(out, text.encode())
+    report_obj["seconds"] = round(time.perf_counter() - start_time, 2)
+    write_bytes_atomic(report_path, (json.dumps(report_obj, indent=1, allow_nan=False, default=str) + "\n").encode())
+    return report_obj
