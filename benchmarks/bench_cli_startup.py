@@ -8,6 +8,11 @@ folder rendered once beforehand (``pcgen render --meshes procedural:2 --sweeps 2
 the ``--dataset`` given. ``tests/test_lazy_imports.py`` checks which modules these commands load
 (never their time).
 
+Bytecode is cached as an installed package caches it, also where ``PYTHONDONTWRITEBYTECODE`` is
+set: in a temporary ``PYTHONPYCACHEPREFIX`` (the checkout gets no ``__pycache__``), filled by one
+untimed warm-up run per command. ``--no-bytecode-cache`` keeps the environment's setting (with
+``PYTHONDONTWRITEBYTECODE=1`` every run compiles the project's sources again).
+
 Run: ``python benchmarks/bench_cli_startup.py [--repeats 5] [--root CHECKOUT ...] [--dataset DIR]``;
 ``--root`` times another checkout (e.g. an older commit unpacked with ``git archive``) with this
 interpreter; given several times, the checkouts' runs are interleaved (one column each), so a
@@ -41,9 +46,17 @@ def commands(dataset: str) -> list[tuple[str, list[str]]]:
     ]
 
 
-def timed_run(argv: list[str], root: Path) -> tuple[float, float]:
-    """(wall, CPU) seconds of one fresh run (output discarded; a failure raises)."""
+def child_env(pycache: str | None) -> dict[str, str]:
+    """The commands' environment: a fixed help width; bytecode cached under ``pycache`` unless None."""
     env = {**os.environ, "COLUMNS": "100"}  # the same help layout however the benchmark is run
+    if pycache is not None:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        env["PYTHONPYCACHEPREFIX"] = pycache
+    return env
+
+
+def timed_run(argv: list[str], root: Path, env: dict[str, str]) -> tuple[float, float]:
+    """(wall, CPU) seconds of one fresh run (output discarded; a failure raises)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     subprocess.run([sys.executable, *argv], cwd=root, env=env, check=True,
@@ -53,12 +66,15 @@ def timed_run(argv: list[str], root: Path) -> tuple[float, float]:
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
-def best_times(argv: list[str], roots: list[Path], repeats: int) -> list[tuple[float, float]]:
-    """Best (wall, CPU) of ``repeats`` fresh runs in each checkout, the checkouts interleaved."""
+def best_times(argv: list[str], roots: list[Path], repeats: int, env: dict[str, str]) -> list[tuple[float, float]]:
+    """Best (wall, CPU) of ``repeats`` fresh runs in each checkout after one warm-up run each, the
+    checkouts interleaved."""
+    for root in roots:
+        timed_run(argv, root, env)
     best = [(float("inf"), float("inf"))] * len(roots)
     for _ in range(repeats):
         for i, root in enumerate(roots):
-            wall, cpu = timed_run(argv, root)
+            wall, cpu = timed_run(argv, root, env)
             best[i] = (min(best[i][0], wall), min(best[i][1], cpu))
     return best
 
@@ -74,20 +90,24 @@ def main() -> None:
     parser.add_argument("--root", type=Path, action="append",
                         help="checkout whose packages are timed (default: this one); repeat to compare checkouts")
     parser.add_argument("--dataset", help="sweep folder for pcgen validate (default: render a small one first)")
+    parser.add_argument("--no-bytecode-cache", action="store_true",
+                        help="keep the environment's bytecode setting (PYTHONDONTWRITEBYTECODE=1: every run compiles)")
     args = parser.parse_args()
     roots = [r.resolve() for r in args.root or [ROOT]]
     with tempfile.TemporaryDirectory(prefix="bench_cli_") as tmp:
+        env = child_env(None if args.no_bytecode_cache else str(Path(tmp) / "pycache"))
         dataset = args.dataset
         if dataset is None:
             dataset = str(Path(tmp) / "sweeps")
             render_dataset(roots[-1], Path(dataset))
-        print(f"CLI start-up, best of {args.repeats} fresh processes: wall s (CPU s); {platform.machine()}, "
-              f"{os.cpu_count()} CPUs, Python {platform.python_version()}")
+        cache = "the environment's bytecode setting" if args.no_bytecode_cache else "bytecode cached"
+        print(f"CLI start-up, best of {args.repeats} fresh processes ({cache}): wall s (CPU s); "
+              f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}")
         for i, root in enumerate(roots):
             print(f"  [{i}] {root}")
         print(f"  {'command':<28} " + " ".join(f"{f'[{i}]':>15}" for i in range(len(roots))))
         for label, argv in commands(dataset):
-            cells = [f"{wall:6.2f} ({cpu:5.2f})" for wall, cpu in best_times(argv, roots, args.repeats)]
+            cells = [f"{wall:6.2f} ({cpu:5.2f})" for wall, cpu in best_times(argv, roots, args.repeats, env)]
             print(f"  {label:<28} " + " ".join(f"{c:>15}" for c in cells), flush=True)
 
 
