@@ -426,7 +426,7 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
     if not groups["fit"]:
         raise FitError(f"{real}: no fit vehicle could be replayed ({len(failures)} failures"
                        + (f": {failures[0]['instance_id']}: {failures[0]['reason']}" if failures else "") + ")")
-    rough_real = {g: _real_rough(real_sweeps, table, [s.key for s in groups[g]], step_fit) for g in groups}
+    rough_real = {g: _real_rough(real_sweeps, table, [s.key for s in groups[g]], step_real or step_fit) for g in groups}  # the real step: its own neighbours
 
     cache: dict[tuple, dict] = {}
     dcd_subset = _dcd_subset(len(groups["fit"]))
