@@ -101,3 +101,19 @@ def test_fit_sensor_errors(tmp_path):
     r = CliRunner().invoke(pcgen_cli.app, ["fit-sensor", str(tmp_path / "nope"), "--meshes", "procedural:1", "--out", str(tmp_path / "f.toml")])
     assert r.exit_code == 2 and "error:" in r.output
     assert not (tmp_path / "f.toml").exists()
+
+
+def test_fit_sensor_on_two_real_kitti_tracks(tmp_path):
+    """The command on tracks 4 and 5 of the shared KITTI sequence (one procedural mesh): one vehicle fitted,
+    one held out, the HDL-64E's 0.18 deg azimuth step measured (2000 columns), the counts brought closer."""
+    from kitti_tracks import write_short_tracks
+
+    root = write_short_tracks(tmp_path / "kitti" / "training")
+    real, out = tmp_path / "real", tmp_path / "kitti_fitted.toml"
+    _pcgen("extract", root.parent, "--format", "kitti-tracking", "--out", real)
+    _pcgen("fit-sensor", real, "--meshes", "procedural:1", "--lidar", "kitti", "--out", out, "--passes", "1")
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert len(report["split"]["fit"]) == 1 and len(report["split"]["held_out"]) == 1 and not report["failures"]
+    assert report["columns"]["measured_step_deg"] == pytest.approx(0.18, abs=0.01) and report["fitted"]["columns"] == 2000
+    assert report["after"]["fit"]["median_abs_log_count_ratio"] < report["before"]["fit"]["median_abs_log_count_ratio"]
+    assert load_sensor_file(out).columns == 2000
