@@ -57,12 +57,12 @@ class PipelineConfig:
     mv_points: int = 256
     """FPS points per sweep (the paper: 256)."""
     mv_head_init: str = "default"
-    """Initialisation of the final map of the ``full`` MV-DeepSDF models (``mvdeepsdf.setnet.network.HEAD_INITS``):
+    """Initialisation of the final map of the ``full`` MV-DeepSDF models (``mvdeepsdf.setnet.variants.HEAD_INITS``):
     ``default`` (the paper's) or ``mean_latent`` (start at the mean-latent baseline); the ablations keep ``default``."""
     mv_val_fraction: float = 0.1
     """Share of the training vehicles held out for MV-DeepSDF's validation loss."""
     ablations: tuple[str, ...] = ("encoder_only", "multiplicative", "max_pool")
-    """MV-DeepSDF ablation variants trained besides ``full`` (``mvdeepsdf.setnet.network.MV_VARIANTS``)."""
+    """MV-DeepSDF ablation variants trained besides ``full`` (``mvdeepsdf.setnet.variants.MV_VARIANTS``)."""
     study_sweep_counts: tuple[int, ...] = (3, 6, 9)
     """Sweeps per vehicle of the sweep-count study (the paper: 3 / 6 / 9); empty: no such study."""
     study_points: tuple[int, ...] = (256, 128)
@@ -99,7 +99,7 @@ class PipelineConfig:
     the sweeps are rendered with the dataset definition's seed, as ``pipelines demo`` renders them (:mod:`pipelines.context`)."""
 
     def __post_init__(self) -> None:
-        from mvdeepsdf.setnet.network import MV_VARIANTS
+        from mvdeepsdf.setnet.variants import MV_VARIANTS
 
         if isinstance(self.ablations, str):
             raise ValueError("ablations must be a tuple of variant names, not a string")

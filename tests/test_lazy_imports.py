@@ -96,9 +96,6 @@ def test_pipelines_help_loads_no_renderer_or_plotting(tmp_path):
     assert not heavy_in(modules, tuple(h for h in HEAVY if h != "torch")), heavy_in(modules)
 
 
-@pytest.mark.xfail(strict=True, reason="pipelines.cli imports pipelines.real_study (DEFAULT_VARIANTS, an option default), "
-                   "which imports pipelines.presets; its module-level PipelineConfig presets run __post_init__, which "
-                   "imports mvdeepsdf.setnet.network (torch) for MV_VARIANTS")
 def test_pipelines_help_loads_no_torch(tmp_path):
     modules = loaded(tmp_path, PIPELINES, "--help")
     assert "torch" not in heavy_in(modules)

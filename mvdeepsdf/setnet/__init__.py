@@ -9,9 +9,18 @@
 
 from __future__ import annotations
 
-from .network import MVNetConfig, MV_VARIANTS, HEAD_INITS, PCNEncoder, MVDeepSDF
-from .dataset import VehicleSet, SetBatch, SweepSetDataset, collate_sets
-from .train import TrainMVConfig, MVEpoch, train_mv, load_mv_model, MODEL_FILE, CHECKPOINT_FILE
+import importlib
+from typing import TYPE_CHECKING, Any
+
+# Re-exported lazily (PEP 562): ``mvdeepsdf.setnet.variants`` (the names configs validate against)
+# loads without torch; the first name that needs a network imports it.
+_EXPORTS: dict[str, tuple[str, ...]] = {
+    "variants": ("MV_VARIANTS", "HEAD_INITS"),
+    "network": ("MVNetConfig", "PCNEncoder", "MVDeepSDF"),
+    "dataset": ("VehicleSet", "SetBatch", "SweepSetDataset", "collate_sets"),
+    "train": ("TrainMVConfig", "MVEpoch", "train_mv", "load_mv_model", "MODEL_FILE", "CHECKPOINT_FILE"),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 
 __all__ = [
     "MVNetConfig",
@@ -30,3 +39,30 @@ __all__ = [
     "MODEL_FILE",
     "CHECKPOINT_FILE",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _MODULE_OF:
+        value = getattr(importlib.import_module(f"{__name__}.{_MODULE_OF[name]}"), name)
+    elif name.startswith("__"):  # a dunder lookup (pickle, inspect, pytest): never a submodule
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    else:
+        try:
+            value = importlib.import_module(f"{__name__}.{name}")  # a submodule: mvdeepsdf.setnet.train
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_MODULE_OF, *_EXPORTS})
+
+
+if TYPE_CHECKING:  # what type checkers and IDEs see; at run time __getattr__ imports on first use
+    from mvdeepsdf.setnet.dataset import SetBatch, SweepSetDataset, VehicleSet, collate_sets
+    from mvdeepsdf.setnet.network import MVDeepSDF, MVNetConfig, PCNEncoder
+    from mvdeepsdf.setnet.train import CHECKPOINT_FILE, MODEL_FILE, MVEpoch, TrainMVConfig, load_mv_model, train_mv
+    from mvdeepsdf.setnet.variants import HEAD_INITS, MV_VARIANTS
