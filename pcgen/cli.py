@@ -159,7 +159,7 @@ UnitsOpt = Annotated[Optional[str], typer.Option(help="The mesh files are at rea
 def render(
     out: Annotated[str, typer.Option("--out", help="Output folder (or s3://bucket/prefix) for shards and manifest.json.")],
     meshes: MeshesOpt = MESHES,
-    lidar: Annotated[str, typer.Option(help="Sensor: waymo, kitti, vdc, or a .toml/.json/.yaml file.")] = "waymo",
+    lidar: Annotated[str, typer.Option(help="Sensor: waymo, kitti, kitti_fitted, vdc, or a .toml/.json/.yaml file.")] = "waymo",
     poses: Annotated[Optional[str], typer.Option("--poses", help="Pose replay: a sweep folder (e.g. pcgen extract output); one sweep per row, the sensor at the row's sensor_origin and scale (metres_per_unit), keeping its instance_id, sweep_index, frame_id and track_id. --meshes is then one mesh for every vehicle, or a folder of <instance_id>.ply/.obj; --sweeps and the pose ranges are not used.")] = None,
     sweeps: Annotated[int, typer.Option(min=1, help="Sweeps per vehicle.")] = config_default(PoseConfig, "sweeps"),
     seed: Annotated[int, typer.Option(help="Global seed (per-vehicle randomness depends on seed and instance id only).")] = config_default(RenderConfig, "seed"),

@@ -223,7 +223,7 @@ def lidar_from_dict(data: dict[str, Any], src: str = "<dict>", default_name: str
     )
 
 
-PRESET_NAMES = ("waymo", "kitti", "vdc")
+PRESET_NAMES = ("waymo", "kitti", "kitti_fitted", "vdc")
 
 
 def load_preset(name: str) -> LidarConfig:
