@@ -297,6 +297,12 @@ def test_pipeline_preset_overrides():
         pipeline_preset("ci", ablations=("full",))
     with pytest.raises(ValueError, match="unknown pipeline config field"):
         PipelineConfig.from_dict({"name": "x", "nope": 1})
+    for bad, match in (({"real_sweep_rule": "random"}, "real_sweep_rule 'random'"), ({"real_format": "nuscenes"}, "real_format"),
+                       ({"real_sweeps": -1}, "real_sweeps"), ({"real_categories": "Car"}, "real_categories"),
+                       ({"sdf_sign_check": 1.5}, "sdf_sign_check")):
+        with pytest.raises(ValueError, match=match):
+            pipeline_preset("ci", **bad)
+    assert PipelineConfig.from_dict(pipeline_preset("ci", real="/data/kitti", real_categories=("Car",)).to_dict()).real_categories == ("Car",)
 
 
 def test_demo_and_run_render_a_dataset_alike(tmp_path):
