@@ -41,6 +41,7 @@ __all__ = [
     "eval_config",
     "progress_step",
     "count_logger",
+    "method_logger",
     "METHOD_ORDER",
     "mv_methods",
 ]
@@ -165,5 +166,17 @@ def count_logger(label: str) -> Callable[[int, int], None]:
         if done >= state["next"] or done == total:
             log.info("%s: %d/%d", label, done, total)
             state["next"] = done + progress_step(total)
+
+    return progress
+
+
+def method_logger(label: str) -> Callable[[str, int, int], None]:
+    """``progress(method, done, total)`` that logs ``label method: done/total meshes`` about four times per method."""
+    state: dict[str, int] = {}
+
+    def progress(method: str, done: int, total: int) -> None:
+        if done >= state.get(method, 0) or done == total:
+            log.info("%s %s: %d/%d meshes", label, method, done, total)
+            state[method] = done + progress_step(total, 4)
 
     return progress

@@ -43,7 +43,16 @@ from pathlib import Path
 from typing import Any
 
 from data_manifests import write_bytes_atomic
-from pipelines.context import METHOD_ORDER, RunContext, StageError, count_logger, eval_config, fitting_protocol, mv_methods
+from pipelines.context import (
+    METHOD_ORDER,
+    RunContext,
+    StageError,
+    count_logger,
+    eval_config,
+    fitting_protocol,
+    method_logger,
+    mv_methods,
+)
 
 __all__ = ["DENSEST_SINGLE", "REAL_CSV", "REAL_MD", "REAL_FIELDS", "real_config", "run_real", "check_real", "real_markdown"]
 
@@ -165,7 +174,7 @@ def _reconstruct(ctx: RunContext, sweeps: Path, latents: dict[str, Path], out: P
         latents=latents["sweep"], stacked_latents=latents["stacked"], resolution=c.mesh_resolution, batch=c.fit_batch,
         device=c.device, seed=c.seed,
     )
-    reconstruct(config)
+    reconstruct(config, progress=method_logger("real reconstruct"))
     folders = dict(read_reconstruction(out))
     return [(m, folders[m]) for m in (*METHOD_ORDER, *mv_methods(c))]
 

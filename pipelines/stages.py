@@ -41,6 +41,7 @@ from pipelines.context import (
     count_logger,
     eval_config,
     fitting_protocol,
+    method_logger,
     mv_methods,
     progress_step,
     render_configs,
@@ -379,14 +380,7 @@ def _reconstruct_config(ctx: RunContext) -> dict[str, Any]:
 def _reconstruct_run(ctx: RunContext) -> dict[str, Any]:
     from mvdeepsdf.evaluation.reconstruction import reconstruct
 
-    state: dict[str, int] = {}
-
-    def progress(method: str, done: int, total: int) -> None:
-        if done >= state.get(method, 0) or done == total:
-            log.info("reconstruct %s: %d/%d meshes", method, done, total)
-            state[method] = done + progress_step(total, 4)
-
-    result = reconstruct(_reconstruct_job(ctx), progress=progress)
+    result = reconstruct(_reconstruct_job(ctx), progress=method_logger("reconstruct"))
     empty = {m.name: m.empty for m in result.methods if m.empty}
     if empty:
         log.warning("reconstruct: latents without a surface: %s", empty)
