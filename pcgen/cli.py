@@ -517,7 +517,7 @@ def fit_sensor(
     passes: Annotated[int, typer.Option(min=1, help="Most coordinate-descent passes.")] = config_default(pcgen.fit_sensor.FitSensorConfig, "passes"),
     alpha: Annotated[float, typer.Option(min=0.0, help="DCD alpha per metre (as pcgen compare).")] = config_default(pcgen.fit_sensor.FitSensorConfig, "alpha_per_m"),
 ) -> None:
-    """Fit the parametric ray drop ([drop]) and range noise of a sensor so that pose-replayed sweeps of REAL
+    """Fit the parametric ray drop (the sensor file's drop section) and range noise of a sensor so that pose-replayed sweeps of REAL
     match the real ones (columns measured first), on a hash split of the vehicles; writes the sensor TOML and
     a JSON report of before / after on the fit and held-out vehicles (docs/real-data.md).
 
