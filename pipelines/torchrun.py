@@ -119,6 +119,10 @@ def main(argv: list[str] | None = None) -> int:
         results = [_train(job) for job in spec["jobs"]]
         if distributed.is_main():
             write_json_atomic(Path(spec["result"]), results, indent=None, allow_nan=True)
+        # Leave together, and only after a success (a rank that raised must not wait here for the others):
+        # a rank tearing gloo down while its peer is still busy can abort at exit ("terminate called
+        # without an active exception", seen once in CI in the last step of a finished training).
+        distributed.barrier()
     finally:
         distributed.cleanup()
     return 0

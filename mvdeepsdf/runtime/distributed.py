@@ -154,6 +154,9 @@ def setup(device: str = "auto") -> DistInfo:
 def cleanup() -> None:
     """Leave the process group if this process joined one (call once at the end of the job)."""
     if _initialized():
+        import gc
+
+        gc.collect()  # drop finished DDP work objects (they hold tensors) while the interpreter is fully alive
         torch.distributed.destroy_process_group()
 
 
