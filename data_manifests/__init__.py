@@ -19,6 +19,8 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from .lazy import resolve_lazy
+
 # The names are re-exported lazily (PEP 562): ``import data_manifests.exit_codes`` (every command
 # line does, for its exit codes) or ``data_manifests.config_defaults`` loads only the standard
 # library, and pyarrow / numpy are imported with the first name that needs them.
@@ -77,24 +79,13 @@ _WHOLE = ("schemas", "shards", "manifest", "validate", "datasets", "lock")  # lo
 
 
 def __getattr__(name: str) -> Any:
-    if name == "__all__":
-        names = list(_OWN_ALL)
-        for module in _WHOLE:
-            names += importlib.import_module(f"{__name__}.{module}").__all__
-        value: Any = names
-    elif name in _MODULE_OF:
-        value = getattr(importlib.import_module(f"{__name__}.{_MODULE_OF[name]}"), name)
-    elif name.startswith("__"):  # a dunder lookup (pickle, inspect, pytest): never a submodule
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    else:
-        try:
-            value = importlib.import_module(f"{__name__}.{name}")  # a submodule: data_manifests.storage
-        except ModuleNotFoundError as exc:
-            if exc.name != f"{__name__}.{name}":
-                raise
-            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    globals()[name] = value
-    return value
+    if name != "__all__":
+        return resolve_lazy(__name__, name, _MODULE_OF, globals())
+    names = list(_OWN_ALL)
+    for module in _WHOLE:
+        names += importlib.import_module(f"{__name__}.{module}").__all__
+    globals()[name] = names
+    return names
 
 
 def __dir__() -> list[str]:

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING, Any
+
+from data_manifests.lazy import resolve_lazy
 
 # The names are re-exported lazily (PEP 562): ``python -m pipelines --help`` imports pipelines.cli,
 # which must not pull every stage (and what they import) in before a command runs.
@@ -32,19 +33,7 @@ __all__ = [
 
 
 def __getattr__(name: str) -> Any:
-    if name in _MODULE_OF:
-        value = getattr(importlib.import_module(f"{__name__}.{_MODULE_OF[name]}"), name)
-    elif name.startswith("__"):  # a dunder lookup (pickle, inspect, pytest): never a submodule
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    else:
-        try:
-            value = importlib.import_module(f"{__name__}.{name}")  # a submodule: pipelines.stages
-        except ModuleNotFoundError as exc:
-            if exc.name != f"{__name__}.{name}":
-                raise
-            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    globals()[name] = value
-    return value
+    return resolve_lazy(__name__, name, _MODULE_OF, globals())
 
 
 def __dir__() -> list[str]:

@@ -9,8 +9,9 @@
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING, Any
+
+from data_manifests.lazy import resolve_lazy
 
 # Re-exported lazily (PEP 562): ``mvdeepsdf.setnet.variants`` (the names configs validate against)
 # loads without torch; the first name that needs a network imports it.
@@ -42,19 +43,7 @@ __all__ = [
 
 
 def __getattr__(name: str) -> Any:
-    if name in _MODULE_OF:
-        value = getattr(importlib.import_module(f"{__name__}.{_MODULE_OF[name]}"), name)
-    elif name.startswith("__"):  # a dunder lookup (pickle, inspect, pytest): never a submodule
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    else:
-        try:
-            value = importlib.import_module(f"{__name__}.{name}")  # a submodule: mvdeepsdf.setnet.train
-        except ModuleNotFoundError as exc:
-            if exc.name != f"{__name__}.{name}":
-                raise
-            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    globals()[name] = value
-    return value
+    return resolve_lazy(__name__, name, _MODULE_OF, globals())
 
 
 def __dir__() -> list[str]:
