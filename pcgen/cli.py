@@ -17,6 +17,7 @@ import pcgen.extract.job
 import pcgen.fit_sensor
 import pcgen.job
 import pcgen.meshes.sources
+import pcgen.occlusion
 import pcgen.sdf.job
 from data_manifests.config_defaults import config_default
 from data_manifests.executor import ExecutorConfig
@@ -153,14 +154,43 @@ ForwardOpt = Annotated[Optional[str], typer.Option(help="Source axis pointing to
 UpOpt = Annotated[Optional[str], typer.Option(help="Source axis pointing up; ShapeNet: +y.")]
 RealLengthOpt = Annotated[float, typer.Option(help="Real vehicle length in metres for metres-per-unit (procedural meshes use their own).")]
 UnitsOpt = Annotated[Optional[str], typer.Option(help="The mesh files are at real size in this unit (m, metres, cm, mm): metres-per-unit from each mesh's own extent, --real-length ignored.")]
+OcclusionOpt = Annotated[str, typer.Option(help="Pose replay: auto (remove the returns hidden by the real occluders pcgen extract wrote beside the poses, when there are any) or off.")]
+OCCLUSION = config_default(pcgen.occlusion.OcclusionConfig, "mode")
+REPLAY_UNUSED = {
+    "sweeps": "pose replay renders one sweep per row of the --poses folder",
+    "range_min": "pose replay puts the sensor at each row's sensor_origin",
+    "range_max": "pose replay puts the sensor at each row's sensor_origin",
+    "height_min": "pose replay puts the sensor at each row's sensor_origin",
+    "height_max": "pose replay puts the sensor at each row's sensor_origin",
+    "real_length": "pose replay scales every mesh to its row's metres_per_unit",
+    "units": "pose replay scales every mesh to its row's metres_per_unit",
+}
+"""``render`` options that do not apply with ``--poses`` (given explicitly: exit 2), and why."""
+
+
+def _given(ctx: typer.Context, name: str) -> bool:
+    """Whether the option ``name`` was given on the command line (or its environment variable), not defaulted."""
+    source = ctx.get_parameter_source(name)  # a ParameterSource of typer's click (vendored or not): compared by name
+    return source is not None and source.name in ("COMMANDLINE", "ENVIRONMENT")
+
+
+def _check_render_options(ctx: typer.Context, replay: bool) -> None:
+    """Exit 2 on an option given explicitly that the kind of render asked for would ignore."""
+    if replay:
+        for name, why in REPLAY_UNUSED.items():
+            if _given(ctx, name):
+                _fail(f"--{name.replace('_', '-')} does not apply with --poses: {why}")
+    elif _given(ctx, "occlusion"):
+        _fail("--occlusion applies only to pose replay (--poses DIR): a sampled render has no real scene")
 
 
 @app.command()
 def render(
+    ctx: typer.Context,
     out: Annotated[str, typer.Option("--out", help="Output folder (or s3://bucket/prefix) for shards and manifest.json.")],
     meshes: MeshesOpt = MESHES,
     lidar: Annotated[str, typer.Option(help="Sensor: waymo, kitti, kitti_fitted, vdc, or a .toml/.json/.yaml file.")] = "waymo",
-    poses: Annotated[Optional[str], typer.Option("--poses", help="Pose replay: a sweep folder (e.g. pcgen extract output); one sweep per row, the sensor at the row's sensor_origin and scale (metres_per_unit), keeping its instance_id, sweep_index, frame_id and track_id. --meshes is then one mesh for every vehicle, or a folder of <instance_id>.ply/.obj; --sweeps and the pose ranges are not used.")] = None,
+    poses: Annotated[Optional[str], typer.Option("--poses", help="Pose replay: a sweep folder (e.g. pcgen extract output); one sweep per row, the sensor at the row's sensor_origin and scale (metres_per_unit), keeping its instance_id, sweep_index, frame_id and track_id. --meshes is then one mesh for every vehicle, or a folder of <instance_id>.ply/.obj; --sweeps, the pose ranges, --real-length and --units do not apply (exit 2 when given).")] = None,
     sweeps: Annotated[int, typer.Option(min=1, help="Sweeps per vehicle.")] = config_default(PoseConfig, "sweeps"),
     seed: Annotated[int, typer.Option(help="Global seed (per-vehicle randomness depends on seed and instance id only).")] = config_default(RenderConfig, "seed"),
     workers: WorkersOpt = WORKERS,
@@ -173,6 +203,7 @@ def render(
     height_max: Annotated[float, typer.Option(help="Highest sensor height above ground, canonical units.")] = config_default(PoseConfig, "height_max"),
     backend: Annotated[str, typer.Option(help=f"Ray-casting back end: {' or '.join(RENDER_BACKENDS)} (both Embree).")] = config_default(RenderConfig, "backend"),
     no_cull: Annotated[bool, typer.Option("--no-cull", help="Cast the full sweep instead of only the beams that can reach the vehicle.")] = not config_default(RenderConfig, "cull"),
+    occlusion: OcclusionOpt = OCCLUSION,
     dataset: Annotated[Optional[str], typer.Option(help="Dataset definition (name or .toml) assigning splits by instance id.")] = None,
     forward: ForwardOpt = None,
     up: UpOpt = None,
@@ -187,6 +218,7 @@ def render(
     replay the sensor positions of DIR's sweeps instead of sampling poses (pose replay, docs/real-data.md).
 
     Exit code 0: every vehicle rendered; 1: some failed (listed in manifest.json); 2: nothing rendered."""
+    _check_render_options(ctx, poses is not None)
     _start_job(out, verbose)
     from pcgen.job import render_dataset
     from pcgen.lidar import SensorConfigError, resolve_lidar
@@ -205,7 +237,7 @@ def render(
         _render_replay(poses_dir, meshes, sensor, out, seed=seed, no_noise=no_noise, backend=backend, no_cull=no_cull,
                        dataset=dataset, axes=_axes(forward, up), real_length=real_length, units=units, executor=executor,
                        workers=workers, ray_address=ray_address, max_rows=max_rows, shard_instances=shard_instances,
-                       overwrite=overwrite)
+                       overwrite=overwrite, occlusion=occlusion)
         return
     splits = _dataset_splits(dataset, items)
     config = RenderConfig(lidar=sensor, poses=poses, seed=seed, noise=not no_noise, backend=backend, cull=not no_cull)
@@ -227,18 +259,21 @@ def render(
 
 def _render_replay(poses: str, meshes: str, sensor, out: str, *, seed: int, no_noise: bool, backend: str, no_cull: bool,
                    dataset: Optional[str], axes, real_length: float, units: Optional[str], executor: str, workers: int,
-                   ray_address: Optional[str], max_rows: int, shard_instances: Optional[int], overwrite: bool) -> None:
+                   ray_address: Optional[str], max_rows: int, shard_instances: Optional[int], overwrite: bool,
+                   occlusion: str) -> None:
     """``pcgen render --poses DIR``: the pose replay job (pcgen/replay.py), its summary and exit code."""
     from data_manifests.opener import DatasetError
     from pcgen.meshes.sources import MeshError
+    from pcgen.occlusion import OcclusionConfig
     from pcgen.replay import ReplayConfig, plan_replay, replay_dataset
 
     try:
-        plan = plan_replay(poses, meshes, axes, real_length, units)
+        occluding = OcclusionConfig(mode=occlusion)
+        plan = plan_replay(poses, meshes, axes, real_length, units, occluders=occluding.mode != "off")
     except (DatasetError, MeshError, ValueError) as exc:
         _fail(str(exc))  # a DatasetError names the poses folder and the failed check
     splits = _dataset_splits(dataset, plan.items) or plan.splits
-    config = ReplayConfig(lidar=sensor, seed=seed, noise=not no_noise, backend=backend, cull=not no_cull)
+    config = ReplayConfig(lidar=sensor, seed=seed, noise=not no_noise, backend=backend, cull=not no_cull, occlusion=occluding)
     summary = _run_job(
         "replay", replay_dataset, plan, len(plan.items), config, out, executor=executor, workers=workers,
         ray_address=ray_address, max_rows=max_rows, shard_instances=shard_instances, overwrite=overwrite, splits=splits,
@@ -247,6 +282,7 @@ def _render_replay(poses: str, meshes: str, sensor, out: str, *, seed: int, no_n
         ("poses", f"{plan.poses['location']} ({plan.poses['instances']} vehicles, {plan.poses['sweeps']} sweeps)"),
         ("meshes", meshes),
         ("lidar", sensor.name + (" (no noise)" if no_noise else "")),
+        ("occlusion", occluding.resolved(plan.poses["occluders"]).to_dict()["note"]),
         ("instances", summary.instances),
         ("resumed from earlier run", summary.resumed_instances),
         ("sweeps", summary.sweeps),
@@ -516,6 +552,7 @@ def fit_sensor(
     keep_columns: Annotated[bool, typer.Option("--keep-columns", help="Keep the sensor's columns instead of measuring them from the real azimuth step.")] = not config_default(pcgen.fit_sensor.FitSensorConfig, "fit_columns"),
     passes: Annotated[int, typer.Option(min=1, help="Most coordinate-descent passes.")] = config_default(pcgen.fit_sensor.FitSensorConfig, "passes"),
     alpha: Annotated[float, typer.Option(min=0.0, help="DCD alpha per metre (as pcgen compare).")] = config_default(pcgen.fit_sensor.FitSensorConfig, "alpha_per_m"),
+    occlusion: Annotated[str, typer.Option(help="auto (remove the replayed returns hidden by REAL's occluders, as pcgen render --poses does) or off.")] = config_default(pcgen.fit_sensor.FitSensorConfig, "occlusion"),
 ) -> None:
     """Fit the parametric ray drop (the sensor file's drop section) and range noise of a sensor so that pose-replayed sweeps of REAL
     match the real ones (columns measured first), on a hash split of the vehicles; writes the sensor TOML and
@@ -531,7 +568,7 @@ def fit_sensor(
     from pcgen.meshes.sources import MeshError
 
     config = FitSensorConfig(lidar=lidar, fit_fraction=fit_fraction, seed=seed, fit_columns=not keep_columns, passes=passes,
-                             alpha_per_m=alpha)
+                             alpha_per_m=alpha, occlusion=occlusion)
     try:
         r = run_fit(real, meshes, out, config, report_path,
                     on_progress=lambda n, name, params, obj: console.print(f"pass {n + 1} {name}: objective {obj:.4f}", highlight=False))
@@ -550,6 +587,7 @@ def fit_sensor(
                   f"{f['grazing_start_deg']:g} deg, far {f['far_rate']:g}; noise {f['range_noise_m']:g} m", highlight=False)
     console.print(line("fit", "fit"), highlight=False)
     console.print(line("held_out", "held out"), highlight=False)
+    console.print(f"occlusion: {r['occlusion']['note']}", highlight=False)
     console.print(f"wrote {out} and {report_path}", highlight=False)
     exit_job(len(r["split"]["fit"]) + len(r["split"]["held_out"]) - len(r["failures"]), len(r["failures"]), "vehicle", out, str(report_path))
 

@@ -18,8 +18,11 @@ azimuth phase or the one drawn from ``(seed, instance id)``, culled to the mesh'
 without noise and drop; range noise and drop are then applied exactly as the renderer applies them
 (:func:`pcgen.scan.scan_sweeps`: the per-sweep stream ``noise/<sweep_index>`` gives one normal and
 one uniform number per return, the normal moves the return along its beam by ``range_noise_m``,
-the uniform keeps it when below the keep probability), so every candidate is the replay that
-sensor would write, at the cost of a few array operations. The objective over the fit sweeps is::
+the uniform keeps it when below the keep probability), and the returns hidden by the real
+occluders of ``REAL`` are removed as the replay removes them (``occlusion`` ``auto``, the default,
+when the folder has occluder files: :mod:`pcgen.occlusion`; the nearest occluder in each return's
+beam footprint is found once, the range test is redone per candidate on the noisy range), so every
+candidate is the replay that sensor would write, at the cost of a few array operations. The objective over the fit sweeps is::
 
     J = median_s |ln((n_sim + 1) / (n_real + 1))| + W_DCD * mean_s DCD_s + W_ROUGH * |ln(rough_sim / rough_real)|
 
@@ -60,6 +63,7 @@ import numpy as np
 from data_manifests.storage import Location, write_bytes_atomic
 from pcgen.compare import ALPHA_PER_M, azimuth_steps_deg, dcd_from_neighbours, elevation_deg, estimate_rings, read_sweeps
 from pcgen.lidar import DropModel, LidarConfig, SensorConfigError, resolve_lidar
+from pcgen.occlusion import OcclusionConfig, footprint_ranges, occluded_mask
 
 __all__ = ["FitSensorConfig", "FitError", "GRIDS", "PARAMETERS", "COLUMN_ROUNDING", "split_instances",
            "ring_roughness_m", "sensor_toml", "fit_sensor"]
@@ -105,6 +109,8 @@ class FitSensorConfig:
     """Most coordinate-descent passes."""
     alpha_per_m: float = ALPHA_PER_M
     """DCD alpha, per metre."""
+    occlusion: str = OcclusionConfig().mode
+    """Occlusion by the real occluders of the folder, as ``pcgen render --poses --occlusion``: ``auto`` or ``off``."""
 
 
 # -- the split -------------------------------------------------------------------------------------------
@@ -178,10 +184,16 @@ class _Sweep:
     """(M, 3) metres."""
     real_origin: np.ndarray
     real_tree: Any
+    occluder_range: np.ndarray
+    """(N,) canonical range of the nearest real occluder in each return's beam footprint (``inf``: none, or
+    occlusion off; :func:`pcgen.occlusion.footprint_ranges`)."""
+    occlusion: OcclusionConfig
 
 
-def _cast(items, lidar: LidarConfig, seed: int, real: dict, failures: list[dict]) -> dict[str, list[_Sweep]]:
-    """Noise-free replay of every item's sweeps with their streams (one list of sweeps per instance)."""
+def _cast(items, lidar: LidarConfig, seed: int, real: dict, failures: list[dict],
+          occlusion: OcclusionConfig = OcclusionConfig(mode="off")) -> dict[str, list[_Sweep]]:
+    """Noise-free replay of every item's sweeps with their streams (one list of sweeps per instance), with
+    the nearest occluder of each return's footprint when ``occlusion`` is active."""
     from pcgen.meshes.sources import MeshError, load_mesh
     from pcgen.raycast import make_caster
     from pcgen.scan import scan_sweeps
@@ -215,7 +227,7 @@ def _cast(items, lidar: LidarConfig, seed: int, real: dict, failures: list[dict]
             failures.append({"instance_id": iid, "reason": f"all {len(scans)} replayed sweeps have 0 points"})
             continue
         sweeps = []
-        for p, origin, scan in zip(item.poses, origins, scans):
+        for p, origin, scan, phase in zip(item.poses, origins, scans, phases):
             key = (iid, p.sweep_index)
             if key not in real:
                 continue
@@ -228,11 +240,20 @@ def _cast(items, lidar: LidarConfig, seed: int, real: dict, failures: list[dict]
             r = real[key]
             ring = scan.ring.astype(np.int64)
             az = _azimuth_deg(pts, origin)
+            occ = np.full(n, np.inf)
+            if occlusion.active and item.occluders is not None:
+                occ = footprint_ranges(clean, phase, origin, scan.ring, scan.column,
+                                       item.occluders.of_sweep(p.sweep_index), occlusion)
             sweeps.append(_Sweep(key, mpu, origin, unit, rng_u, scan.incidence_deg.astype(np.float64), ring,
                                  normal, uniform, np.lexsort((az, ring)), az, r.points, r.origin,
-                                 cKDTree(r.points) if len(r.points) else None))
+                                 cKDTree(r.points) if len(r.points) else None, occ, occlusion))
         out[iid] = sweeps
     return out
+
+
+def _hidden(s: _Sweep, rng_u: np.ndarray) -> np.ndarray:
+    """(N,) bool: the returns of ``s`` at (noisy) ranges ``rng_u`` that its real occluders hide (the replay's test)."""
+    return occluded_mask(s.occluder_range, rng_u.astype(np.float32), s.mpu, s.occlusion)
 
 
 def _simulate(s: _Sweep, lidar: LidarConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -244,6 +265,7 @@ def _simulate(s: _Sweep, lidar: LidarConfig) -> tuple[np.ndarray, np.ndarray, np
     keep = np.ones(len(rng_u), bool)
     if not lidar.drop.is_off:
         keep = s.uniform < lidar.drop.keep_probability(s.incidence, rng_u * s.mpu, lidar.max_range_m)
+    keep &= ~_hidden(s, rng_u)
     pts = (s.origin_u[None] + s.unit[keep] * rng_u[keep][:, None]) * s.mpu
     return keep, rng_u, pts
 
@@ -263,7 +285,7 @@ def _profile_base(sweeps: list[_Sweep], lidar: LidarConfig) -> float:
             rng_u = np.maximum(rng_u + s.normal * (lidar.range_noise_m / s.mpu), 0.0)
         p = other.keep_probability(s.incidence, rng_u * s.mpu, lidar.max_range_m)
         with np.errstate(divide="ignore"):
-            q = np.sort(np.where(p > 0, s.uniform / np.maximum(p, 1e-300), np.inf))
+            q = np.sort(np.where((p > 0) & ~_hidden(s, rng_u), s.uniform / np.maximum(p, 1e-300), np.inf))
         counts = np.searchsorted(q, 1.0 - grid, side="left")
         terms.append(np.abs(np.log((counts + 1.0) / (len(s.real_points) + 1.0))))
     score = np.median(np.stack(terms), axis=0)
@@ -404,8 +426,13 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
         raise FitError(str(exc)) from exc
     out = Path(out)
     report_path = Path(report) if report is not None else out.with_suffix(".json")
+    try:
+        occlusion = OcclusionConfig(mode=config.occlusion)
+    except ValueError as exc:
+        raise FitError(str(exc)) from exc
     real_sweeps, real_info = read_sweeps(real)
-    plan = plan_replay(real, meshes)
+    plan = plan_replay(real, meshes, occluders=occlusion.mode != "off")
+    occlusion = occlusion.resolved(sum(it.occluders is not None for it in plan.items))
     fit_ids, held_ids = split_instances([it.instance_id for it in plan.items], config.fit_fraction)
     table = np.asarray(start.inclinations_deg, np.float64)
     keys = {g: sorted(k for k in real_sweeps if k[0] in set(ids)) for g, ids in (("fit", fit_ids), ("held_out", held_ids))}
@@ -421,7 +448,7 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
     step_fit = sensor.azimuth_step_deg
     failures: list[dict] = []
     by_id = {it.instance_id: it for it in plan.items}
-    cast = _cast([by_id[i] for i in fit_ids + held_ids], sensor, config.seed, real_sweeps, failures)
+    cast = _cast([by_id[i] for i in fit_ids + held_ids], sensor, config.seed, real_sweeps, failures, occlusion)
     groups = {g: [s for i in ids for s in cast.get(i, [])] for g, ids in (("fit", fit_ids), ("held_out", held_ids))}
     if not groups["fit"]:
         raise FitError(f"{real}: no fit vehicle could be replayed ({len(failures)} failures"
@@ -480,7 +507,7 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
 
     # "before" is the start sensor as it is (its own columns): replayed again when the columns changed
     if sensor.columns != start.columns:
-        before_cast = _cast([by_id[i] for i in fit_ids + held_ids], start, config.seed, real_sweeps, [])
+        before_cast = _cast([by_id[i] for i in fit_ids + held_ids], start, config.seed, real_sweeps, [], occlusion)
         before_groups = {g: [s for i in ids for s in before_cast.get(i, [])] for g, ids in (("fit", fit_ids), ("held_out", held_ids))}
         before = {g: (_measure(before_groups[g], start, config.alpha_per_m, rough_real[g], start.azimuth_step_deg)
                       if before_groups[g] else None) for g in groups}
@@ -499,6 +526,7 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
         "split": {"rule": f"vehicles sorted by sha256(instance_id); the first max(1, round({config.fit_fraction} * n)) fit, "
                           "the rest held out", "fit": fit_ids, "held_out": held_ids},
         "columns": {"measured_step_deg": step_real, "fitted": config.fit_columns},
+        "occlusion": occlusion.to_dict(),
         "objective": {"formula": "median |ln((n_sim + 1) / (n_real + 1))| + W_DCD * mean DCD + W_ROUGH * |ln(rough_sim / rough_real)|",
                       "W_DCD": W_DCD, "W_ROUGH": W_ROUGH, "dcd_sweeps": len(dcd_subset), "alpha_per_m": config.alpha_per_m, "grids": {k: list(v) for k, v in GRIDS.items()}},
         "objective_start": objective_start,

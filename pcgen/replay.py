@@ -23,6 +23,16 @@ sensor's azimuth phase (where column 0 points) is the row's ``azimuth_phase_deg`
 from ``(seed, instance id)`` as ``pcgen render`` draws it; noise and drop use the render job's
 per-sweep streams ``noise/<sweep_index>``.
 
+Occlusion (``occlusion``, :mod:`pcgen.occlusion`): when the poses folder lists an occluders file per
+vehicle (``pcgen extract`` writes ``occluders/<instance_id>.npz``: the real points between the sensor
+and the vehicle) and the mode is ``auto`` (the default), a replayed return is removed when a real
+point of the same sweep lies in its beam footprint nearer than the return by more than ``margin_m``.
+It is applied to the finished sweep (after noise and drop, whose per-return draws are made before
+anything is removed), so the other returns are those of the unoccluded replay, bit for bit. A folder
+without occluders (a rendered one, or an older extraction) is replayed without occlusion, and the
+manifest's ``config.replay.occlusion`` says so (``active`` false, ``note``); ``off`` never occludes
+(and does not read the occluders files).
+
 Meshes (``--meshes SOURCE``):
 
 - a folder: one mesh per instance id (``<instance_id>.ply``, ``.obj`` or another mesh suffix,
@@ -43,7 +53,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -52,19 +62,22 @@ import pyarrow as pa
 
 from data_manifests import SWEEPS, Manifest
 from data_manifests.jobs import InstanceError, JobError, JobOptions, run_instance_job, sum_int_column
+from data_manifests.manifest import member_name
 from data_manifests.opener import open_dataset
 from data_manifests.storage import Location
 from pcgen.job import RenderSummary, pcgen_job, points_bound, source_record
 from pcgen.lidar import LidarConfig
 from pcgen.meshes.normalize import AxisConvention
 from pcgen.meshes.sources import MESH_SUFFIXES, LoadedMesh, MeshError, MeshItem, expand_variables, load_mesh, resolve_meshes
+from pcgen.occlusion import OcclusionConfig, Occluders, OccludersError, footprint_ranges, occluded_mask, read_occluders
 from pcgen.poses import SensorPose
 from pcgen.raycast import check_backend, make_caster
 from pcgen.render import RenderedSweep, sweeps_to_table
-from pcgen.scan import scan_sweeps
+from pcgen.scan import SweepPoints, scan_sweeps
 from pcgen.seeding import instance_rng
 
-__all__ = ["ReplayConfig", "PoseRow", "ReplayItem", "ReplayPlan", "plan_replay", "replay_instance", "replay_dataset"]
+__all__ = ["ReplayConfig", "PoseRow", "ReplayItem", "ReplayPlan", "plan_replay", "occlude_sweep", "replay_instance",
+           "replay_dataset"]
 
 POSE_COLUMNS = ("instance_id", "sweep_index", "sensor_origin", "azimuth_deg", "range", "height", "azimuth_phase_deg",
                 "metres_per_unit", "split", "frame_id", "track_id")
@@ -87,6 +100,9 @@ class ReplayConfig:
     """Ray-casting back end (as ``pcgen render``)."""
     cull: bool = True
     """Cast only the beams that can reach the mesh's bounding box (same output, faster)."""
+    occlusion: OcclusionConfig = field(default_factory=OcclusionConfig)
+    """Occlusion by the poses folder's real occluders (:mod:`pcgen.occlusion`); :func:`replay_dataset`
+    sets its ``active`` flag from the plan."""
 
     @property
     def effective_lidar(self) -> LidarConfig:
@@ -96,7 +112,7 @@ class ReplayConfig:
     def to_dict(self) -> dict:
         lidar = self.effective_lidar
         return {"lidar": lidar.to_dict(), "lidar_config_hash": lidar.config_hash(), "seed": self.seed,
-                "noise": self.noise, "backend": self.backend, "cull": self.cull}
+                "noise": self.noise, "backend": self.backend, "cull": self.cull, "occlusion": self.occlusion.to_dict()}
 
 
 @dataclass(frozen=True)
@@ -127,6 +143,8 @@ class ReplayItem:
     """None when no mesh was found (``problem`` says why)."""
     poses: tuple[PoseRow, ...]
     problem: str | None = None
+    occluders: Occluders | None = None
+    """The vehicle's real occluders (None: the poses folder has none for it, or they were not read)."""
 
 
 @dataclass(frozen=True)
@@ -137,7 +155,8 @@ class ReplayPlan:
     splits: dict[str, str]
     """Split of every instance, from the poses rows."""
     poses: dict
-    """``location``, ``config_hash``, ``shards_sha256`` (digest of its shards' sha256), ``instances``, ``sweeps``."""
+    """``location``, ``config_hash``, ``shards_sha256`` (digest of its shards' sha256), ``instances``, ``sweeps``,
+    ``occluders`` (vehicles with an occluders file read) and ``occluders_sha256`` (digest of their sha256)."""
     meshes: str
     """The ``--meshes`` source as given."""
 
@@ -146,7 +165,8 @@ def _finite(value: Any) -> float | None:
     return None if value is None or not np.isfinite(value) else float(value)
 
 
-def _read_poses(poses: Location) -> tuple[dict[str, list[PoseRow]], dict[str, str], dict]:
+def _read_poses(poses: Location) -> tuple[dict[str, list[PoseRow]], dict[str, str], dict, Any]:
+    """The poses rows by instance id, the splits, the ``poses`` info of the plan and the opened dataset."""
     dataset = open_dataset(poses, "sweeps")
     names = [c for c in POSE_COLUMNS if c in dataset.kind.schema.names]
     table = dataset.read_table(names)
@@ -174,7 +194,30 @@ def _read_poses(poses: Location) -> tuple[dict[str, list[PoseRow]], dict[str, st
     digest = hashlib.sha256("".join(s.sha256 for s in dataset.shards).encode()).hexdigest()
     info = {"location": str(dataset.location), "config_hash": dataset.config_hash, "shards_sha256": digest,
             "instances": len(rows), "sweeps": n}
-    return rows, splits, info
+    return rows, splits, info, dataset
+
+
+def _read_occluders(dataset, ids: set[str]) -> tuple[dict[str, Occluders], dict[str, str], dict]:
+    """The occluders files the poses folder's source records list (``occluders`` + ``occluders_sha256``),
+    read and checked: (by instance id, problems by instance id, the ``occluders`` info of the plan)."""
+    found: dict[str, Occluders] = {}
+    problems: dict[str, str] = {}
+    digests = []
+    for source in dataset.manifest.sources:
+        iid, rel = source.get("instance_id"), source.get("occluders")
+        if iid not in ids or not isinstance(rel, str):
+            continue
+        name = member_name(rel)
+        where = str(dataset.store.member(rel))
+        try:
+            if name is None or not dataset.store.is_file(name):
+                raise OccludersError(f"{where}: occluders file of {iid!r} is missing")
+            found[iid] = read_occluders(dataset.store.read_bytes(name), where, source.get("occluders_sha256"))
+            digests.append(f"{iid}:{source.get('occluders_sha256')}")
+        except (OccludersError, OSError) as exc:
+            problems[iid] = str(exc)
+    digest = hashlib.sha256("\n".join(sorted(digests)).encode()).hexdigest() if digests else None
+    return found, problems, {"occluders": len(found), "occluders_sha256": digest}
 
 
 def _folder_meshes(folder: Path, query: str, axes: AxisConvention | None, real_length_m: float,
@@ -192,16 +235,21 @@ def _folder_meshes(folder: Path, query: str, axes: AxisConvention | None, real_l
 
 
 def plan_replay(poses: Location, meshes: str, axes: AxisConvention | None = None, real_length_m: float = 4.5,
-                units: str | None = None) -> ReplayPlan:
+                units: str | None = None, occluders: bool = True) -> ReplayPlan:
     """Read the poses folder (through the verifying opener) and find each vehicle's mesh (module docstring).
+
+    With ``occluders`` the occluders files its manifest lists are read too (checked against their sha256);
+    a missing or damaged one makes that vehicle a recorded failure.
 
     Raises:
         DatasetError: the poses folder is not a complete, intact sweep folder.
         MeshError: the mesh source cannot be resolved (no such file, a folder without meshes...).
     """
-    rows, splits, info = _read_poses(poses)
+    rows, splits, info, dataset = _read_poses(poses)
     if not rows:
         raise MeshError(f"{poses}: the poses folder holds no sweeps")
+    found, broken, occ_info = _read_occluders(dataset, set(rows)) if occluders else ({}, {}, {"occluders": 0, "occluders_sha256": None})
+    info.update(occ_info)
     path, _, query = expand_variables(meshes).partition("?")
     per_instance = Path(path).is_dir() and not path.startswith("procedural")
     if per_instance:
@@ -217,7 +265,7 @@ def plan_replay(poses: Location, meshes: str, axes: AxisConvention | None = None
     for iid in sorted(rows):
         item = shared or by_id.get(iid)
         if item is not None:
-            items.append(ReplayItem(iid, item.source, item, tuple(rows[iid])))
+            items.append(ReplayItem(iid, item.source, item, tuple(rows[iid]), broken.get(iid), found.get(iid)))
             continue
         if per_instance:
             looked = str(Path(path) / f"{iid}.ply")
@@ -241,6 +289,22 @@ def _loaded_for(item: ReplayItem) -> LoadedMesh:
     return LoadedMesh(item=dataclasses.replace(loaded.item, instance_id=item.instance_id), mesh=mesh, sha256=loaded.sha256)
 
 
+def occlude_sweep(scan: SweepPoints, occluders: np.ndarray, lidar: LidarConfig, phase_deg: float, origin: np.ndarray,
+                  metres_per_unit: float, config: OcclusionConfig) -> tuple[SweepPoints, int]:
+    """``scan`` without its returns hidden by ``occluders`` ((K, 3) canonical points of the same sweep, seen
+    from ``origin`` (3,); :mod:`pcgen.occlusion`), and how many were removed."""
+    if len(scan) == 0 or len(occluders) == 0:
+        return scan, 0
+    ranges = footprint_ranges(lidar, phase_deg, origin, scan.ring, scan.column, occluders, config)
+    hidden = occluded_mask(ranges, scan.return_range, metres_per_unit, config)
+    if not hidden.any():
+        return scan, 0
+    keep = ~hidden
+    return dataclasses.replace(scan, points=scan.points[keep], ring=scan.ring[keep], column=scan.column[keep],
+                               return_range=scan.return_range[keep], incidence_deg=scan.incidence_deg[keep],
+                               intensity=scan.intensity[keep]), int(hidden.sum())
+
+
 def replay_instance(item: ReplayItem, config: ReplayConfig, split: str) -> tuple[pa.Table, dict]:
     """One vehicle's replayed sweeps (rows) and its source record; raises :class:`InstanceError` or
     :class:`MeshError` (recorded failures) when it has no usable mesh or no sweep hits it."""
@@ -257,6 +321,14 @@ def replay_instance(item: ReplayItem, config: ReplayConfig, split: str) -> tuple
     if not any(len(s) for s in scans):
         raise MeshError(f"{item.source}: all {len(scans)} replayed sweeps of {iid} have 0 points: the {lidar.name} "
                         f"sensor never hits the mesh at {mesh.metres_per_unit:g} m per unit")
+    occlusion = None
+    if config.occlusion.active and item.occluders is not None:
+        removed = 0
+        for k, (p, ph) in enumerate(zip(item.poses, phases)):
+            scans[k], n = occlude_sweep(scans[k], item.occluders.of_sweep(p.sweep_index), lidar, float(ph),
+                                        np.asarray(p.origin, np.float64), mesh.metres_per_unit, config.occlusion)
+            removed += n
+        occlusion = {"occluder_points": int(len(item.occluders.points)), "removed_returns": removed}
     sweeps = [RenderedSweep(p.sweep_index, pose, float(ph), scan)
               for p, pose, ph, scan in zip(item.poses, poses, phases, scans)]
     table = sweeps_to_table(loaded, sweeps, config, split)
@@ -269,6 +341,7 @@ def replay_instance(item: ReplayItem, config: ReplayConfig, split: str) -> tuple
         "replayed_sweeps": len(sweeps),
         "frames": [p.frame_id for p in item.poses],
         "track_id": next((p.track_id for p in item.poses if p.track_id is not None), None),
+        "occlusion": occlusion,
     })
     return table, record
 
@@ -308,6 +381,7 @@ def replay_dataset(
         check_backend(config.backend)
     except (ImportError, ValueError) as exc:
         raise JobError(f"ray-casting back end {config.backend!r} is not usable here: {exc}") from exc
+    config = dataclasses.replace(config, occlusion=config.occlusion.resolved(sum(it.occluders is not None for it in plan.items)))
     options = JobOptions(workers=workers, executor=executor, splits=splits or plan.splits, max_rows=max_rows,
                          max_bytes=max_bytes, shard_instances=shard_instances, overwrite=overwrite, on_progress=on_progress)
     extra = {"poses": plan.poses, "meshes": plan.meshes,

@@ -77,9 +77,11 @@ class Scan:
     """(K,) float32 their intensities."""
 
 
-def scan_frame(placed: list[tuple[Vehicle, Callable[[np.ndarray], np.ndarray]]], ground: np.ndarray) -> Scan:
+def scan_frame(placed: list[tuple[Vehicle, Callable[[np.ndarray], np.ndarray]]], ground: np.ndarray,
+               obstacles: tuple[tuple[np.ndarray, np.ndarray], ...] = ()) -> Scan:
     """Scan vehicles placed by ``to_sensor(points_box (N, 3)) -> (N, 3)`` standing on the ground quad
-    ``ground`` ((4, 3) corners, sensor frame; one plane under every vehicle)."""
+    ``ground`` ((4, 3) corners, sensor frame; one plane under every vehicle), with ``obstacles``
+    (vertices (V, 3) sensor frame, faces (F, 3)) in the full scan only."""
     lidar = resolve_lidar("kitti").without_noise()
     verts, faces = [], []
     offset = 0
@@ -90,6 +92,8 @@ def scan_frame(placed: list[tuple[Vehicle, Callable[[np.ndarray], np.ndarray]]],
     car_v, car_f = np.concatenate(verts), np.concatenate(faces)
     all_v = np.concatenate([car_v, ground])
     all_f = np.concatenate([car_f, np.array([[0, 1, 2], [0, 2, 3]]) + len(car_v)])
+    for v, f in obstacles:
+        all_v, all_f = np.concatenate([all_v, v]), np.concatenate([all_f, f + len(all_v)])
     origin = np.zeros(3)
 
     def cast(v: np.ndarray, f: np.ndarray):
@@ -116,12 +120,13 @@ def _rot(axis: str, deg: float) -> np.ndarray:
     return r
 
 
-def tilted_calibration() -> tuple[np.ndarray, np.ndarray]:
-    """A non-trivial ``(R_rect (3, 3), Tr_velo_to_cam (3, 4))``: axes swap, a few degrees of tilt, an offset."""
+def tilted_calibration(scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """A non-trivial ``(R_rect (3, 3), Tr_velo_to_cam (3, 4))``: axes swap, a few degrees of tilt (times
+    ``scale``), an offset."""
     velo_to_cam_axes = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-    tilt = _rot("x", 2.0) @ _rot("y", -3.0) @ _rot("z", 1.5)
+    tilt = _rot("x", 2.0 * scale) @ _rot("y", -3.0 * scale) @ _rot("z", 1.5 * scale)
     tr = np.concatenate([velo_to_cam_axes @ tilt, np.array([[0.27], [-0.08], [-0.31]])], axis=1)
-    r_rect = _rot("x", 0.8) @ _rot("y", -0.5)
+    r_rect = _rot("x", 0.8 * scale) @ _rot("y", -0.5 * scale)
     return r_rect, tr
 
 
@@ -316,3 +321,74 @@ def write_tracks(root: Path, suffixes=(".bin", ".npy", ".pcd", ".ply"), poses: b
     if poses:
         (root / "poses.csv").write_text("\n".join(pose_rows) + "\n")
     return scene
+
+
+# -- an occluded KITTI tracking sequence ------------------------------------------------------------
+def box_mesh(centre: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(8, 3) vertices and (12, 3) outward faces of the axis-aligned box ``centre +- half``."""
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    return np.asarray(centre, np.float64) + signs * np.asarray(half, np.float64), faces
+
+
+POST_CENTRE = np.array([6.0, 1.2, -SENSOR_HEIGHT_M + 1.1])
+"""Centre of the occluding post (sensor frame, metres): 0.5 x 0.5 x 2.2 m on the ground, in front of track 0."""
+POST_HALF = np.array([0.25, 0.25, 1.1])
+
+
+@dataclass
+class OccludedScene:
+    """A KITTI tracking scene in which a post (no label) stands between the sensor and track 0."""
+
+    kitti: KittiScene
+    post: tuple[np.ndarray, np.ndarray]
+    """(vertices (8, 3) sensor frame, faces (12, 3)) of the post (the same in every frame)."""
+    to_sensor: dict[tuple[int, int], Callable[[np.ndarray], np.ndarray]] = field(default_factory=dict)
+    """(track, frame) -> box frame (metres) to sensor frame, as the scan placed the mesh."""
+
+
+def write_occluded_kitti_tracking(root: Path, seq: str = "0000", frames: int = 3, tilt: float = 0.1) -> OccludedScene:
+    """Track 0 (a sedan about 12 m ahead) partly hidden by an unlabelled post 6 m ahead, track 1 (a van
+    to the right) in the open; the calibration of :func:`write_kitti_tracking` with its tilt times ``tilt``
+    (0.1: about 0.4 deg, KITTI's order; the full 3.6 deg would put the real lower beam block, 0.51 deg
+    apart, over the replay's upper one, 0.34 deg apart, and leave every third replayed beam there
+    between two real rings)."""
+    r_rect, tr = tilted_calibration(tilt)
+    rect_velo = rect_from_velo(r_rect, tr)
+    velo_rect = np.linalg.inv(rect_velo)
+    write_kitti_calib(root / "calib" / f"{seq}.txt", r_rect, tr, tracking_keys=True)
+    vehicles = {0: procedural_vehicle(0), 1: procedural_vehicle(5)}
+    scene = OccludedScene(KittiScene(root=root, vehicles=vehicles, rect_velo=rect_velo), box_mesh(POST_CENTRE, POST_HALF))
+    lines = []
+    for k in range(frames):
+        placed = []
+        starts = {0: (np.array([12.0, 2.0, 0.0]), 1.2), 1: (np.array([10.0, -6.0, 0.0]), -0.3)}
+        for tid, vehicle in vehicles.items():
+            centre, ry = starts[tid]
+            centre = centre + np.array([0.3 * k, 0.1 * k, -SENSOR_HEIGHT_M + vehicle.size_m[2] / 2])
+            line = label_line(k, tid, "Car" if tid == 0 else "Van", kitti_box(vehicle, centre, ry + 0.02 * k, rect_velo))
+            box = _parse_box(line)
+            scene.kitti.boxes[(tid, k)] = box
+            lines.append(line)
+            to_sensor = lambda p, box=box: devkit_box_to_rect(box, p) @ velo_rect[:3, :3].T + velo_rect[:3, 3]  # noqa: E731
+            scene.to_sensor[(tid, k)] = to_sensor
+            placed.append((vehicle, to_sensor))
+        y = ground_y_rect(rect_velo)
+        lo, hi = np.array([-30.0, 0.0, -30.0]), np.array([30.0, 0.0, 40.0])
+        ground_rect = np.array([[lo[0], y, lo[2]], [hi[0], y, lo[2]], [hi[0], y, hi[2]], [lo[0], y, hi[2]]])
+        scan = scan_frame(placed, ground_rect @ velo_rect[:3, :3].T + velo_rect[:3, 3], obstacles=(scene.post,))
+        scene.kitti.scans[k] = scan
+        write_bin(root / "velodyne" / seq / f"{k:06d}.bin", scan.points, scan.intensity)
+    (root / "label_02").mkdir(parents=True, exist_ok=True)
+    (root / "label_02" / f"{seq}.txt").write_text("\n".join(lines) + "\n")
+    return scene
+
+
+def sensor_from_box(to_sensor: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """(4, 4) the affine map ``to_sensor`` (box frame metres -> sensor frame) as a matrix."""
+    b = to_sensor(np.zeros((1, 3)))[0]
+    out = np.eye(4)
+    out[:3, :3] = np.stack([to_sensor(np.eye(3)[i:i + 1])[0] - b for i in range(3)], axis=1)
+    out[:3, 3] = b
+    return out

@@ -36,6 +36,7 @@ from mvdeepsdf.setnet.train import TrainMVConfig, train_mv
 from pcgen import cli as pcgen_cli
 from pcgen.compare import CompareConfig
 from pcgen.fit_sensor import FitSensorConfig
+from pcgen.occlusion import OcclusionConfig
 from pcgen.extract.config import ExtractConfig
 from pcgen.extract.job import extract_dataset
 from pcgen.job import render_dataset
@@ -107,6 +108,7 @@ FIELDS: dict[tuple[str, str, str], Field] = {
         ("render", "height_max"): Field(PoseConfig, "height_max"),
         ("render", "backend"): Field(RenderConfig, "backend"),
         ("render", "no_cull"): Field(RenderConfig, "cull", operator.not_),
+        ("render", "occlusion"): Field(OcclusionConfig, "mode"),
         ("render", "real_length"): Field(resolve_meshes, "real_length_m"),
         ("render", "units"): Field(resolve_meshes, "units"),
         **_executor("render"),
@@ -146,6 +148,7 @@ FIELDS: dict[tuple[str, str, str], Field] = {
         ("fit-sensor", "keep_columns"): Field(FitSensorConfig, "fit_columns", operator.not_),
         ("fit-sensor", "passes"): Field(FitSensorConfig, "passes"),
         ("fit-sensor", "alpha"): Field(FitSensorConfig, "alpha_per_m"),
+        ("fit-sensor", "occlusion"): Field(FitSensorConfig, "occlusion"),
     }.items()
 } | {
     ("mvdeepsdf", *key): value

@@ -22,6 +22,7 @@ from data_manifests import Manifest, validate_dataset
 from pcgen.cli import app
 from pcgen.extract import ExtractConfig, extract_dataset, plan_extraction
 from pcgen.job import JobError
+from pcgen.occlusion import read_occluders
 from pcgen.raycast import make_caster
 
 runner = CliRunner()
@@ -63,7 +64,8 @@ def rows_by_instance(out):
 
 
 def shard_bytes(out):
-    files = sorted(out.glob("sweeps-*.parquet")) + sorted((out / "ground_truth").glob("*.npy"))
+    files = (sorted(out.glob("sweeps-*.parquet")) + sorted((out / "ground_truth").glob("*.npy"))
+             + sorted((out / "occluders").glob("*.npz")))
     return {p.relative_to(out).as_posix(): p.read_bytes() for p in files}
 
 
@@ -214,3 +216,52 @@ def test_cli_extract_and_validate(kitti_scene, tmp_path):
     r = runner.invoke(app, ["extract", str(kitti_scene.root), "--format", "kitti-tracking", "--out", str(out),
                             "--min-frames", "4", "--categories", "car"])
     assert r.exit_code == 0 and "already complete" in " ".join(r.output.split())  # rich wraps long lines
+
+
+@pytest.fixture(scope="module")
+def occluded(tmp_path_factory):
+    """The occluded KITTI tracking scene (a post in front of track 0) and its extraction."""
+    scene = scenes.write_occluded_kitti_tracking(tmp_path_factory.mktemp("occluded") / "training")
+    config = ExtractConfig(format="kitti-tracking")
+    out = tmp_path_factory.mktemp("occluded_out") / "out"
+    extract_dataset(plan_extraction(scene.kitti.root, config), config, out)
+    return scene, out
+
+
+def test_occluders_hold_what_hides_the_vehicle_and_not_the_vehicle(occluded):
+    """occluders/<instance_id>.npz (listed with its sha256) holds, per sweep, scan points in the canonical
+    frame: every scan point that hides the vehicle (the ray through it goes on to hit the vehicle) is
+    there, the post's among them for track 0 and none for track 1 (the post is not in its window), and
+    none is the vehicle's own (inside its grown box)."""
+    scene, out = occluded
+    manifest = Manifest.load(out)
+    assert validate_dataset(out).ok
+    post_v, post_f = scene.post
+    post_lo, post_hi = post_v.min(axis=0) - 1e-4, post_v.max(axis=0) + 1e-4
+    for source in manifest.sources:
+        tid = int(source["track_id"])
+        vehicle = scene.kitti.vehicles[tid]
+        assert source["occluders"] == f"occluders/{source['instance_id']}.npz"
+        occ = read_occluders((out / source["occluders"]).read_bytes(), source["occluders"], source["occluders_sha256"])
+        assert source["occluder_points"] == len(occ.points) > 0
+        mpu = source["metres_per_unit"]
+        size = np.asarray(source["size_m"])
+        on_post = 0
+        for k in range(len(source["frames"])):
+            to_sensor = scene.to_sensor[(tid, k)]
+            box = occ.of_sweep(k).astype(np.float64) * mpu  # box frame, metres
+            assert not (np.abs(box) <= size / 2 + 0.1 - 1e-4).all(axis=1).any(), "a point of the vehicle's grown box"
+            sensor = to_sensor(box)
+            scan = scene.kitti.scans[k].points.astype(np.float64)
+            dist, idx = cKDTree(scan).query(sensor)
+            assert dist.max() < 1e-4, "an occluder that is no scan point"
+            post = ((sensor >= post_lo) & (sensor <= post_hi)).all(axis=1)
+            on_post += int(post.sum())
+            # the scan points whose ray would go on to hit the vehicle (more than 5 cm behind them)
+            r = np.linalg.norm(scan, axis=1)
+            hits = make_caster(to_sensor(scenes.box_metres(vehicle)), vehicle.faces).cast(np.zeros_like(scan), scan / r[:, None])
+            hiding = np.flatnonzero(np.isfinite(hits.t) & (hits.t > r + 0.05))
+            assert set(hiding.tolist()) <= set(idx.tolist()), f"track {tid} sweep {k}: a point hiding it is missing"
+            if tid == 0:
+                assert len(hiding) > 100
+        assert (on_post > 300) if tid == 0 else (on_post == 0), (tid, on_post)

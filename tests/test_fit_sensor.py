@@ -117,3 +117,33 @@ def test_fit_sensor_on_two_real_kitti_tracks(tmp_path):
     assert report["columns"]["measured_step_deg"] == pytest.approx(0.18, abs=0.01) and report["fitted"]["columns"] == 2000
     assert report["after"]["fit"]["median_abs_log_count_ratio"] < report["before"]["fit"]["median_abs_log_count_ratio"]
     assert load_sensor_file(out).columns == 2000
+
+
+def test_fit_sensor_with_occlusion_is_the_occluded_replay(tmp_path):
+    """On a real-like folder with occluders (the synthetic KITTI log with a post in front of track 0) the fit
+    removes the occluded returns as pcgen render --poses does: the report's numbers, per group, are those
+    pcgen compare reads off the replay with the fitted sensor; with --occlusion off they differ."""
+    import extract_scenes as scenes
+
+    scenes.write_occluded_kitti_tracking(tmp_path / "log" / "training")
+    real, out = tmp_path / "real", tmp_path / "fitted.toml"
+    _pcgen("extract", tmp_path / "log", "--format", "kitti-tracking", "--out", real)
+    _pcgen("fit-sensor", real, "--meshes", "procedural:1", "--lidar", "kitti", "--out", out, "--passes", "1")
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["occlusion"]["active"] and report["occlusion"]["mode"] == "auto" and not report["failures"]
+    _pcgen("render", "--poses", real, "--meshes", "procedural:1", "--lidar", out, "--out", tmp_path / "replay")
+    _pcgen("compare", tmp_path / "replay", real, "--out", tmp_path / "cmp", "--no-figures")
+    with open(tmp_path / "cmp" / "sweeps.csv") as f:
+        rows = list(csv.DictReader(f))
+    for group in ("fit", "held_out"):
+        mine = [r for r in rows if r["instance_id"] in report["split"][group]]
+        after = report["after"][group]
+        assert len(mine) == after["sweeps"] == 3
+        assert float(np.median([float(r["count_ratio"]) for r in mine])) == pytest.approx(after["median_count_ratio"], rel=1e-4)
+        assert float(np.mean([float(r["dcd"]) for r in mine])) == pytest.approx(after["dcd_mean"], abs=1e-4)
+    _pcgen("fit-sensor", real, "--meshes", "procedural:1", "--lidar", "kitti", "--out", tmp_path / "plain.toml", "--passes", "1",
+           "--occlusion", "off")
+    plain = json.loads((tmp_path / "plain.json").read_text())
+    assert plain["occlusion"]["active"] is False
+    occluded = next(g for g in ("fit", "held_out") if "kitti-tracking_0000_t0000" in report["split"][g])
+    assert plain["before"][occluded]["median_count_ratio"] > report["before"][occluded]["median_count_ratio"]

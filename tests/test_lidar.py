@@ -22,12 +22,12 @@ def test_presets_have_the_documented_numbers():
     assert kitti.inclinations_deg[0] == pytest.approx(2.0) and kitti.inclinations_deg[-1] == pytest.approx(-24.8)
     assert np.allclose(-np.diff(vdc.inclinations_deg), 0.2) and vdc.range_noise_m == 0.0
     assert len({load_preset(n).config_hash() for n in PRESET_NAMES}) == len(PRESET_NAMES) == 4
-    # kitti_fitted (pcgen fit-sensor on the shared KITTI tracking sequence): kitti's beams, the real
-    # sensor's 2000 columns (0.18 deg, measured on the scans), a mild drop and 1 cm range noise.
+    # kitti_fitted (pcgen fit-sensor on the shared KITTI tracking sequence, with occlusion): kitti's beams,
+    # the real sensor's 2000 columns (0.18 deg, measured on the scans), a mild drop and 1 cm range noise.
     fitted = load_preset("kitti_fitted")
     assert fitted.inclinations_deg == kitti.inclinations_deg and fitted.max_range_m == kitti.max_range_m
     assert fitted.columns == 2000 and fitted.range_noise_m == pytest.approx(0.01)
-    assert 0 < fitted.drop.base_rate < 0.2
+    assert not fitted.drop.is_off and fitted.drop.base_rate < 0.2
 
 
 def test_no_noise_variant_differs_in_hash():

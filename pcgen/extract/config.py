@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from pcgen.extract.occluders import WINDOW_MARGIN_DEG
 from pcgen.extract.outliers import SOR_K, SOR_STD_RATIO
 
 __all__ = ["FORMATS", "TRACK_FORMATS", "ExtractConfig"]
@@ -41,6 +42,9 @@ class ExtractConfig:
     """Instance id prefix (None: the format name), e.g. ``kitti-tracking`` -> ``kitti-tracking_0000_t0003``."""
     bin_columns: int = 4
     """float32 values per point in ``.bin`` scans (x y z intensity ...)."""
+    occluder_window_deg: float = WINDOW_MARGIN_DEG
+    """The occluders of a sweep (``occluders/``) are the scan's points in the grown box's angular window
+    widened by this on every side, degrees (:mod:`pcgen.extract.occluders`)."""
 
     def __post_init__(self) -> None:
         if self.format not in FORMATS:
@@ -57,6 +61,8 @@ class ExtractConfig:
             raise ValueError(f"min_points must be >= 1, got {self.min_points}")
         if self.sor_k < 1 or self.sor_std_ratio <= 0:
             raise ValueError(f"outlier removal needs k >= 1 and std ratio > 0, got {self.sor_k} and {self.sor_std_ratio}")
+        if not 0.0 <= self.occluder_window_deg < 90.0:
+            raise ValueError(f"occluder_window_deg must be in [0, 90), got {self.occluder_window_deg}")
         if self.bin_columns < 3:
             raise ValueError(f"bin_columns must be >= 3 (x y z), got {self.bin_columns}")
         prefix = self.resolved_id_prefix

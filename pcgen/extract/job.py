@@ -17,9 +17,13 @@ is a failure. Beside the shards:
   canonical frame and cleaned by statistical outlier removal (k = 20, 2 std; docs/method.md section 6),
   the in-the-wild evaluation's ground truth;
 - ``world_poses/<instance_id>.npy`` (tracks format with a poses table): (S, 4, 4) float64
-  ``world_from_box`` of every sweep, in sweep order.
+  ``world_from_box`` of every sweep, in sweep order;
+- ``occluders/<instance_id>.npz``: the scan points that can hide the vehicle in each sweep
+  (outside the grown box, in its angular window widened by ``occluder_window_deg``, nearer than its
+  farthest corner; :mod:`pcgen.extract.occluders`), ``points`` (M, 3) float32 in the canonical frame
+  of the sweep points and ``sweep_index`` (M,) int32 (:mod:`pcgen.occlusion`, which pose replay uses).
 
-Both are listed with their sha256 in the source record. The task returns their bytes with its rows
+All are listed with their sha256 in the source record. The task returns their bytes with its rows
 and the parent process writes them atomically through the output's storage (a local folder or an
 ``s3://`` prefix) before the shard listing the vehicle is committed, so workers (e.g. Ray tasks on
 other machines) never need to see the output. The inputs (``ROOT``) are a local folder or an
@@ -46,12 +50,14 @@ from pcgen.extract.clouds import read_point_cloud
 from pcgen.extract.config import ExtractConfig
 from pcgen.extract.crop import canonical_sensor_pose, crop_box
 from pcgen.extract.items import ExtractError, LayoutError, TrackItem, where
+from pcgen.extract.occluders import select_occluders
 from pcgen.extract.outliers import outlier_mask
 from pcgen.extract.plan import ExtractPlan
 from pcgen.extract.sweeps import RealSweep, real_sweeps_table
 from pcgen.job import pcgen_job
+from pcgen.occlusion import OCCLUDERS_DIR, occluders_bytes
 
-__all__ = ["GROUND_TRUTH_DIR", "WORLD_POSES_DIR", "ExtractPayload", "ExtractSummary", "extract_track", "extract_dataset"]
+__all__ = ["GROUND_TRUTH_DIR", "WORLD_POSES_DIR", "OCCLUDERS_DIR", "ExtractPayload", "ExtractSummary", "extract_track", "extract_dataset"]
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +114,7 @@ def extract_track(item: TrackItem, payload: ExtractPayload, split: str) -> tuple
     dropped: list[dict] = []
     labels: list[str] = []
     world_from_box: list[np.ndarray] = []
+    occluders: list[np.ndarray] = []  # per sweep: (K, 3) float32 canonical occluder points
     in_box = ground = 0
     for fb in item.frames:
         try:
@@ -138,6 +145,8 @@ def extract_track(item: TrackItem, payload: ExtractPayload, split: str) -> tuple
                 pose=canonical_sensor_pose(fb.sensor_from_box, size),
             )
         )
+        hiding = select_occluders(cloud.points, fb.sensor_from_box, size, cfg.margin_m, cfg.occluder_window_deg)
+        occluders.append((hiding / metres_per_unit).astype(np.float32))
         if fb.world_from_sensor is not None:
             world_from_box.append(fb.world_from_sensor @ fb.sensor_from_box)
 
@@ -184,6 +193,11 @@ def extract_track(item: TrackItem, payload: ExtractPayload, split: str) -> tuple
         "ground_truth_points": int(len(truth)),
         "ground_truth_sha256": truth_sha,
     }
+    data = occluders_bytes(np.concatenate(occluders), np.repeat(np.arange(len(sweeps)), [len(o) for o in occluders]))
+    record["occluders"] = f"{OCCLUDERS_DIR}/{item.instance_id}.npz"
+    files[record["occluders"]] = data
+    record["occluders_sha256"] = hashlib.sha256(data).hexdigest()
+    record["occluder_points"] = int(sum(len(o) for o in occluders))
     if world_from_box:
         if len(world_from_box) != len(sweeps):  # the planner gives every frame a pose or a problem
             raise ExtractError(f"{item.instance_id}: {len(sweeps) - len(world_from_box)} sweep(s) without a world pose")
