@@ -55,7 +55,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-import numpy as np
 import pyarrow as pa
 
 from .executor import ExecutorConfig, check_executor, open_executor
@@ -578,11 +577,13 @@ def sum_int_column(out: Location, manifest: Manifest, column: str) -> int:
     """Sum of an integer column over every shard listed in ``manifest`` (read one column at a time).
 
     ``out`` is the output folder or ``s3://`` prefix the shards lie in."""
+    from .arrow_arrays import integer_sum
+
     store = open_storage(out)
     total = 0
     for s in manifest.shards:
-        col = store.read_table(s.path, columns=[column]).column(column)
-        total += int(np.sum(col.to_numpy()))
+        # ParquetFile.read, not pq.read_table (which loads pyarrow.dataset), and integer_sum, not to_numpy (pandas)
+        total += integer_sum(store.parquet_file(s.path).read(columns=[column]).column(column))
     return total
 
 

@@ -344,8 +344,7 @@ class ShardWriter:
         self._closed = True
 
     def _flush(self) -> ShardInfo:
-        import pyarrow.compute as pc  # here: importing the data layer (e.g. for a command's --help) stays cheap
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # here: importing the data layer (e.g. for a command's --help) stays cheap
 
         table = pa.concat_tables(self._buffer).combine_chunks()
         table = table.replace_schema_metadata(self._schema.metadata)
@@ -366,7 +365,8 @@ class ShardWriter:
         name = shard_name(self.prefix, self.next_index)
         self.storage.write_atomic(name, data)
 
-        keys = [str(k) for k in pc.unique(table.column("instance_id")).to_pylist()] if (
+        # The distinct ids in order of first appearance (pc.unique's order), without importing pyarrow.compute (~0.1 s).
+        keys = [str(k) for k in dict.fromkeys(table.column("instance_id").to_pylist())] if (
             "instance_id" in table.column_names
         ) else []
         info = ShardInfo(

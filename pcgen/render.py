@@ -12,6 +12,7 @@ import numpy as np
 import pyarrow as pa
 
 from data_manifests import SWEEPS
+from data_manifests.arrow_arrays import bool_array, fixed_size_list_array, full_array, list_array, numeric_array, string_array
 from pcgen.lidar import LidarConfig
 from pcgen.meshes.sources import LoadedMesh, MeshError
 from pcgen.poses import PoseConfig, SensorPose, sample_poses
@@ -101,52 +102,53 @@ def render_mesh(loaded: LoadedMesh, config: RenderConfig) -> list[RenderedSweep]
     return [RenderedSweep(k, pose, float(phase), scan) for k, (pose, phase, scan) in enumerate(zip(poses, phases, scans))]
 
 
-def _list_column(values: np.ndarray, offsets: np.ndarray) -> pa.Array:
-    return pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), pa.array(values))
-
-
 def sweeps_to_table(
     loaded: LoadedMesh, sweeps: list[RenderedSweep], config: RenderConfig, split: str
 ) -> pa.Table:
-    """One row per sweep in the declared sweep schema."""
+    """One row per sweep in the declared sweep schema.
+
+    The arrays are built from their buffers (:mod:`data_manifests.arrow_arrays`: ``pa.array`` would
+    import pandas); the values and types are those the schema declares.
+    """
     n = len(sweeps)
     counts = np.array([len(s.scan) for s in sweeps], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
 
-    def cat(name: str) -> np.ndarray:
-        return np.concatenate([getattr(s.scan, name) for s in sweeps]) if n else np.empty(0)
+    def cat(name: str, type: pa.DataType) -> pa.ListArray:
+        values = np.concatenate([getattr(s.scan, name) for s in sweeps]) if n else np.empty(0)
+        return list_array(offsets, numeric_array(values, type))
 
-    pts = np.concatenate([s.scan.points for s in sweeps]).astype(np.float32).reshape(-1)
-    points = pa.ListArray.from_arrays(
-        pa.array(offsets, pa.int32()), pa.FixedSizeListArray.from_arrays(pa.array(pts), 3)
-    )
-    origins = np.stack([s.pose.origin for s in sweeps]).astype(np.float32).reshape(-1)
+    def per_sweep(values: list, type: pa.DataType) -> pa.Array:
+        return numeric_array(np.array(values, dtype=np.float64 if pa.types.is_floating(type) else np.int64), type)
+
+    pts = np.concatenate([s.scan.points for s in sweeps]).astype(np.float32)
+    origins = np.stack([s.pose.origin for s in sweeps]).astype(np.float32)
     lidar = config.effective_lidar
     iid = loaded.item.instance_id
     columns = {
-        "instance_id": pa.array([iid] * n, pa.string()),
-        "sweep_index": pa.array([s.sweep_index for s in sweeps], pa.int32()),
-        "lidar": pa.array([lidar.name] * n, pa.string()),
-        "lidar_config_hash": pa.array([lidar.config_hash()] * n, pa.string()),
-        "azimuth_deg": pa.array([s.pose.azimuth_deg for s in sweeps], pa.float32()),
-        "range": pa.array([s.pose.range for s in sweeps], pa.float32()),
-        "height": pa.array([s.pose.height for s in sweeps], pa.float32()),
-        "sensor_origin": pa.FixedSizeListArray.from_arrays(pa.array(origins), 3),
-        "azimuth_phase_deg": pa.array([s.phase_deg for s in sweeps], pa.float32()),
-        "num_points": pa.array(counts, pa.int32()),
-        "points": points,
-        "ring": _list_column(cat("ring").astype(np.int16), offsets),
-        "column": _list_column(cat("column").astype(np.int32), offsets),
-        "return_range": _list_column(cat("return_range").astype(np.float32), offsets),
-        "incidence_deg": _list_column(cat("incidence_deg").astype(np.float32), offsets),
-        "intensity": _list_column(cat("intensity").astype(np.float32), offsets),
-        "split": pa.array([split] * n, pa.string()),
-        "source": pa.array([loaded.item.source] * n, pa.string()),
-        "mesh_sha256": pa.array([loaded.sha256] * n, pa.string()),
-        "metres_per_unit": pa.array([loaded.mesh.metres_per_unit] * n, pa.float32()),
-        "seed": pa.array([config.seed] * n, pa.int64()),
-        "is_real": pa.array([False] * n, pa.bool_()),
+        "instance_id": string_array(iid, n),
+        "sweep_index": per_sweep([s.sweep_index for s in sweeps], pa.int32()),
+        "lidar": string_array(lidar.name, n),
+        "lidar_config_hash": string_array(lidar.config_hash(), n),
+        "azimuth_deg": per_sweep([s.pose.azimuth_deg for s in sweeps], pa.float32()),
+        "range": per_sweep([s.pose.range for s in sweeps], pa.float32()),
+        "height": per_sweep([s.pose.height for s in sweeps], pa.float32()),
+        "sensor_origin": fixed_size_list_array(origins, 3, pa.float32()),
+        "azimuth_phase_deg": per_sweep([s.phase_deg for s in sweeps], pa.float32()),
+        "num_points": numeric_array(counts, pa.int32()),
+        "points": list_array(offsets, fixed_size_list_array(pts, 3, pa.float32())),
+        "ring": cat("ring", pa.int16()),
+        "column": cat("column", pa.int32()),
+        "return_range": cat("return_range", pa.float32()),
+        "incidence_deg": cat("incidence_deg", pa.float32()),
+        "intensity": cat("intensity", pa.float32()),
+        "split": string_array(split, n),
+        "source": string_array(loaded.item.source, n),
+        "mesh_sha256": string_array(loaded.sha256, n),
+        "metres_per_unit": full_array(loaded.mesh.metres_per_unit, n, pa.float32()),
+        "seed": full_array(config.seed, n, pa.int64()),
+        "is_real": bool_array(np.zeros(n, dtype=bool)),
         "frame_id": pa.nulls(n, pa.string()),  # rendered sweeps have no source frame or track
         "track_id": pa.nulls(n, pa.string()),
     }
-    return pa.Table.from_pydict(columns, schema=SWEEPS.schema)
+    return pa.Table.from_arrays([columns[f.name] for f in SWEEPS.schema], schema=SWEEPS.schema)

@@ -145,28 +145,30 @@ def _finish(
     rng: np.random.Generator | None,
 ) -> SweepPoints:
     """Hits of one sweep's M beams (t (M, K), normals (M, K, 3)) -> its returns."""
+    # Rows are selected with np.take on index arrays: the same values as boolean indexing, faster.
     m, k = t.shape
     if k == 1:
-        hit = np.isfinite(t[:, 0])
-        rng_units = t[hit, 0]
-        points = origin[None] + d[hit] * rng_units[:, None]
-        normal = normals[hit, 0]
+        idx = np.flatnonzero(np.isfinite(t[:, 0]))
+        rng_units = np.take(t[:, 0], idx)
+        beam_dir = np.take(d, idx, axis=0)
+        points = origin[None] + beam_dir * rng_units[:, None]
+        normal = np.take(normals[:, 0], idx, axis=0)
     else:
         hit, points, normal = first_peak_average(origin, sub, t, normals, lidar.fpa_gap_m / metres_per_unit)
-        points, normal = points[hit], normal[hit]
+        idx = np.flatnonzero(hit)
+        points, normal = np.take(points, idx, axis=0), np.take(normal, idx, axis=0)
         rng_units = np.sqrt(np.einsum("ij,ij->i", points - origin[None], points - origin[None]))
-    idx = np.flatnonzero(hit)
-    beam_dir = d[idx]
+        beam_dir = np.take(d, idx, axis=0)
     ring = rings[idx // len(columns)]
     column = columns[idx % len(columns)]
 
     keep = rng_units * metres_per_unit <= lidar.max_range_m
     if not keep.all():
-        beam_dir, points, normal, ring, column, rng_units = (
-            a[keep] for a in (beam_dir, points, normal, ring, column, rng_units)
-        )
+        beam_dir, points, normal, ring, column, rng_units = _rows(np.flatnonzero(keep), beam_dir, points, normal, ring,
+                                                                  column, rng_units)
     cos_inc = np.minimum(np.abs(np.einsum("ij,ij->i", beam_dir, normal)), 1.0)
 
+    incidence = None
     if rng is not None:
         noise = rng.standard_normal(len(points))
         u = rng.random(len(points))
@@ -176,8 +178,9 @@ def _finish(
             points = origin[None] + unit * rng_units[:, None]
         if not lidar.drop.is_off:
             incidence = np.rad2deg(np.arccos(cos_inc))
-            kept = u < lidar.drop.keep_probability(incidence, rng_units * metres_per_unit, lidar.max_range_m)
-            points, ring, column, rng_units, cos_inc = (a[kept] for a in (points, ring, column, rng_units, cos_inc))
+            kept = np.flatnonzero(u < lidar.drop.keep_probability(incidence, rng_units * metres_per_unit, lidar.max_range_m))
+            points, ring, column, rng_units, cos_inc, incidence = _rows(kept, points, ring, column, rng_units, cos_inc,
+                                                                        incidence)
     range_m = rng_units * metres_per_unit
     intensity = cos_inc / (1.0 + (range_m / INTENSITY_REF_RANGE_M) ** 2)
     return SweepPoints(
@@ -185,7 +188,12 @@ def _finish(
         ring=ring.astype(np.int16),
         column=column.astype(np.int32),
         return_range=rng_units.astype(np.float32),
-        incidence_deg=np.rad2deg(np.arccos(cos_inc)).astype(np.float32),
+        incidence_deg=(np.rad2deg(np.arccos(cos_inc)) if incidence is None else incidence).astype(np.float32),
         intensity=intensity.astype(np.float32),
         rays_cast=m * k,
     )
+
+
+def _rows(index: np.ndarray, *arrays: np.ndarray) -> list[np.ndarray]:
+    """The rows ``index`` (sorted) of each array."""
+    return [np.take(a, index, axis=0) for a in arrays]

@@ -85,6 +85,25 @@ def test_pcgen_validate_loads_no_heavy_module(tmp_path, sweeps):
     assert "data_manifests.validate" in modules  # it did validate
 
 
+def test_pcgen_render_of_ply_files_loads_only_the_renderer(tmp_path):
+    """``pcgen render`` of exported PLY meshes: open3d's compiled core, no trimesh, pandas, scipy or open3d's
+    visualisation stack (dash, plotly)."""
+    from pcgen.meshes import resolve_meshes
+    from pcgen.meshes.export import export_meshes
+
+    written, failures = export_meshes(resolve_meshes("procedural:2"), tmp_path / "meshes")
+    assert len(written) == 2 and not failures
+    record = tmp_path / "modules.json"
+    out = subprocess.run([sys.executable, "-c", _WRAPPER, PCGEN, str(record), "render", "--meshes", str(tmp_path / "meshes"),
+                          "--out", str(tmp_path / "out"), "--sweeps", "1"], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0 and json.loads(record.read_text())["code"] == 0, out.stderr
+    assert "instances" in out.stderr  # the summary table (rich, on stderr)
+    modules = set(json.loads(record.read_text())["modules"])
+    assert heavy_in(modules) == ["open3d"], heavy_in(modules)
+    assert not heavy_in(modules, ("pandas", "pyarrow.compute")) and "pyarrow.compute" not in modules
+    assert "open3d.pybind" in modules and "open3d.visualization" not in modules and "open3d.ml" not in modules
+
+
 def test_mvdeepsdf_help_loads_no_array_library(tmp_path):
     """``mvdeepsdf --help`` needs typer and the exit-code rule only: no torch, and not even numpy or pyarrow."""
     modules = loaded(tmp_path, MVDEEPSDF, "--help")

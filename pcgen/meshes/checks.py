@@ -44,6 +44,8 @@ import math
 
 import numpy as np
 
+from pcgen.meshes.bounds import axis_extents
+
 __all__ = [
     "DEGENERATE_FACE",
     "MAIN_AREA_SHARE",
@@ -87,7 +89,7 @@ def drop_unreferenced(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(F,) triangle areas and (F,) squared longest edge lengths (float64)."""
     v = np.asarray(vertices, dtype=np.float64)
-    a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
+    a, b, c = (np.take(v, faces[:, i], axis=0) for i in range(3))  # v[faces[:, i]], faster
     ab, ac, bc = b - a, c - a, c - b
     n = np.cross(ab, ac)
     area = 0.5 * np.sqrt(np.einsum("ij,ij->i", n, n))
@@ -96,7 +98,7 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def _extent(v: np.ndarray) -> float:
-    return float(np.max(v.max(axis=0) - v.min(axis=0))) if len(v) else 0.0
+    return float(np.max(axis_extents(v))) if len(v) else 0.0
 
 
 def _components(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -133,13 +135,45 @@ def _shortest_interval(x: np.ndarray, w: np.ndarray, share: float) -> float:
     return float((xs[end[ok]] - xs[start[ok]]).min()) if ok.any() else float(xs[-1] - xs[0])
 
 
+def _interval_lower_bound(x: np.ndarray, w: np.ndarray, share: float, bins: int = 1024) -> float:
+    """A lower bound of :func:`_shortest_interval` from a histogram of ``x`` (no sort): O(len(x)).
+
+    The points of an interval of length L fall in at most ``L / width + 2`` consecutive bins (the bin
+    index is monotone in x), which hold at least their weight; so when the shortest run of bins
+    holding ``share`` of the weight has k bins, L >= (k - 2) width. The bound returned, (k - 4) width,
+    keeps a bin for the rounding of the bin index and one for ``x`` given to a few ulps of the values
+    the exact interval is measured on, and asks for a little less weight than
+    :func:`_shortest_interval` (sums rounded in another order): it never exceeds the exact length.
+    """
+    lo, hi = float(x.min()), float(x.max())
+    width = (hi - lo) / bins
+    if not width > 0:
+        return 0.0
+    index = np.minimum(((x - lo) / width).astype(np.int64), bins - 1)
+    cw = np.concatenate([[0.0], np.cumsum(np.bincount(index, weights=w, minlength=bins))])
+    need = share * cw[-1] * (1 - 1e-9)
+    # k[i]: the fewest bins from bin i on holding `need` (none: the run is cut at the last bin).
+    end = np.searchsorted(cw, cw[:-1] + need, side="left")
+    ok = end <= bins
+    if not ok.any():
+        return 0.0
+    k = int((end[ok] - np.arange(bins)[ok]).min())
+    return max(k - 4, 0) * width * (1 - 1e-9)
+
+
 def _separate_parts(vertices: np.ndarray, faces: np.ndarray, area: np.ndarray, total: float, extent: float) -> str | None:
     # Cheap necessary condition first: the vehicle's faces (>= 99 % of the area) have their centroids
     # inside its box, so along the longest axis some interval no longer than its extent holds 99 %
     # of the area by centroid. When the shortest such interval is longer than extent / ratio, the
     # vehicle's extent is too, and the components need not be computed.
-    axis = int(np.argmax(vertices.max(axis=0) - vertices.min(axis=0)))
-    centroid = vertices[faces, axis].mean(axis=1)
+    axis = int(np.argmax(axis_extents(vertices)))
+    coord = np.ascontiguousarray(vertices[:, axis])
+    # The centroids summed column by column (faster than the mean below, equal to a few ulps) bound the
+    # shortest interval from below without a sort: when the bound passes, so does the test below.
+    approx = (np.take(coord, faces[:, 0]) + np.take(coord, faces[:, 1]) + np.take(coord, faces[:, 2])) / 3.0
+    if _interval_lower_bound(approx, area, MAIN_AREA_SHARE) * EXTENT_RATIO >= extent:
+        return None
+    centroid = np.take(coord, faces).mean(axis=1)  # vertices[faces, axis].mean(axis=1), faster
     if _shortest_interval(centroid, area, MAIN_AREA_SHARE) * EXTENT_RATIO >= extent:
         return None
     label = _components(vertices, faces)
@@ -171,13 +205,41 @@ def _separate_parts(vertices: np.ndarray, faces: np.ndarray, area: np.ndarray, t
     )
 
 
+def _median_rows(v: np.ndarray) -> np.ndarray:
+    """``np.median(v, axis=0)`` of finite (N, 3) ``v``, bit for bit, without its NaN check (which imports numpy.ma).
+
+    numpy's own steps (numpy/lib/_function_base_impl.py, ``_median``): partition at the middle rank(s)
+    and the last, then the mean of the middle one or two rows.
+    """
+    h = len(v) // 2
+    if len(v) % 2:
+        return np.mean(np.partition(v, [h, -1], axis=0)[h : h + 1], axis=0)
+    return np.mean(np.partition(v, [h - 1, h, -1], axis=0)[h - 1 : h + 1], axis=0)
+
+
+def _kept_extent_bound(vertices: np.ndarray, r: np.ndarray, k_max: int) -> float:
+    """A lower bound of the extent left after removing any k <= ``k_max`` of the vertices farthest by ``r``.
+
+    The vertices with r below the ``k_max``-th largest r are never among those removed, so the extent
+    of the rest is at least theirs (0 when there are none). O(V): a partition, no sort.
+    """
+    threshold = np.partition(r, len(r) - k_max)[len(r) - k_max]
+    kept = r < threshold
+    if not kept.any():
+        return 0.0
+    return max(float(np.ptp(vertices[:, j][kept])) for j in range(3))
+
+
 def _stray_vertices(vertices: np.ndarray, faces: np.ndarray, area: np.ndarray, longest_sq: np.ndarray,
                     total: float, extent: float) -> str | None:
     n = len(vertices)
     k_max = min(max(_STRAY_MIN, math.ceil(_STRAY_SHARE * n)), (n - 1) // 2)
     if k_max < 1:
         return None
-    r = np.abs(vertices - np.median(vertices, axis=0)).max(axis=1)
+    d = np.abs(vertices - _median_rows(vertices))
+    r = np.maximum(np.maximum(d[:, 0], d[:, 1]), d[:, 2])  # d.max(axis=1): the same values, faster
+    if not extent > EXTENT_RATIO * _kept_extent_bound(vertices, r, k_max):
+        return None  # no k <= k_max can shrink the box enough (the test below finds no hit), without a sort
     order = np.argsort(-r, kind="stable")
     ranked = vertices[order]
     lo = np.minimum.accumulate(ranked[::-1], axis=0)[::-1]  # lo[k]: min over ranked[k:]

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcgen.meshes.bounds import axis_bounds
+
 __all__ = ["AXES", "AxisConvention", "SHAPENET_AXES", "CANONICAL_AXES", "NormalizedMesh", "axis_rotation", "normalize_mesh"]
 
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
@@ -66,8 +68,7 @@ class NormalizedMesh:
     """Metres per canonical unit."""
 
     def __post_init__(self) -> None:
-        bounds = np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])
-        object.__setattr__(self, "_bounds", bounds)  # frozen; derived once
+        object.__setattr__(self, "_bounds", axis_bounds(self.vertices))  # frozen; derived once
 
     @property
     def bounds(self) -> np.ndarray:
@@ -91,7 +92,7 @@ def normalize_mesh(
     if real_length_m <= 0:
         raise ValueError(f"real length must be positive, got {real_length_m}")
     v = np.asarray(vertices, dtype=np.float64) @ axis_rotation(axes).T
-    lo, hi = v.min(axis=0), v.max(axis=0)
+    lo, hi = axis_bounds(v)
     centre = 0.5 * (lo + hi)
     half = float(np.max(hi - lo)) * 0.5
     if not half > 0:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pcgen.meshes.bounds import axis_extents
 from pcgen.meshes.checks import prepare_mesh
 from pcgen.meshes.normalize import CANONICAL_AXES, SHAPENET_AXES, AxisConvention, NormalizedMesh, normalize_mesh
 
@@ -196,14 +197,35 @@ def _shapenet_models(path: Path) -> list[Path]:
     return sorted(p.parent.parent for p in path.glob(f"*/*/{_SHAPENET_FILE.as_posix()}"))
 
 
-def read_mesh_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """(V, 3) vertices and (F, 3) faces of any trimesh-readable file, all parts concatenated.
+def read_mesh_file(path: str | Path, data: bytes | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3) float64 vertices and (F, 3) int64 faces of any trimesh-readable file, all parts concatenated.
 
-    Raises :class:`MeshError` naming the file for unreadable, empty or non-finite meshes.
+    A PLY triangle mesh is read by :func:`pcgen.meshes.ply.read_ply` (numpy alone, the same arrays),
+    anything else by trimesh. ``data``: the file's bytes when the caller has read them already (a PLY
+    file is then not read again). Raises :class:`MeshError` naming the file for unreadable, empty or
+    non-finite meshes.
     """
+    path = Path(path)
+    if path.suffix.lower() == ".ply":
+        from pcgen.meshes.ply import read_ply
+
+        fast = read_ply(_read_bytes(path) if data is None else data)
+        if fast is not None:
+            return check_arrays(*fast, str(path))
+    return _read_with_trimesh(path)
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise MeshError(f"{path}: cannot read mesh: {type(exc).__name__}: {exc}") from exc
+
+
+def _read_with_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`read_mesh_file` by trimesh, for every format (the reference of the fast PLY reader)."""
     import trimesh
 
-    path = Path(path)
     try:
         loaded = trimesh.load(path, force="mesh", process=False, skip_materials=True)
     except Exception as exc:  # trimesh raises many types for bad files
@@ -221,13 +243,14 @@ def check_arrays(vertices: np.ndarray, faces: np.ndarray, name: str) -> tuple[np
         raise MeshError(f"{name}: mesh is empty (no vertices)")
     if faces.size == 0 or faces.ndim != 2 or faces.shape[1] != 3:
         raise MeshError(f"{name}: mesh has no triangle faces")
-    bad = ~np.isfinite(vertices).all(axis=1)
-    if bad.any():
+    if not np.isfinite(vertices).all():  # one flat pass; the rows are counted only for the message
+        bad = ~np.isfinite(vertices).all(axis=1)
         raise MeshError(f"{name}: {int(bad.sum())} of {len(vertices)} vertices are not finite (NaN or inf)")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise MeshError(f"{name}: face indices out of range [0, {len(vertices)})")
-    used = vertices[np.unique(faces)]
-    if not np.max(used.max(axis=0) - used.min(axis=0)) > 0:
+    referenced = np.zeros(len(vertices), dtype=bool)
+    referenced[faces.ravel()] = True  # the vertices of np.unique(faces), without a sort
+    if not np.max(axis_extents(vertices[referenced])) > 0:
         raise MeshError(f"{name}: mesh has zero extent")
     return vertices, faces
 
@@ -252,8 +275,9 @@ def load_mesh(item: MeshItem) -> LoadedMesh:
         ).hexdigest()
         real_length = params.length
     else:
-        vertices, faces = read_mesh_file(item.source)
-        digest = hashlib.sha256(Path(item.source).read_bytes()).hexdigest()
+        data = _read_bytes(Path(item.source))  # read once: hashed and parsed
+        digest = hashlib.sha256(data).hexdigest()
+        vertices, faces = read_mesh_file(item.source, data)
         real_length = item.real_length_m
     vertices, faces, problem = prepare_mesh(vertices, faces, item.source)
     if problem is not None:

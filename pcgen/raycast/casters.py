@@ -105,7 +105,9 @@ class Open3dCaster:
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, nthreads: int = 1) -> None:
         try:
-            import open3d as o3d
+            from pcgen.raycast.open3d_core import open3d_core
+
+            o3d = open3d_core()  # core and t.geometry, without open3d's visualisation stack
         except ImportError as exc:  # pragma: no cover - depends on the environment
             raise ImportError(
                 "the 'open3d' back end needs `pip install open3d` (and the system library libusb-1.0-0)"
