@@ -173,17 +173,24 @@ def check_executor(config: ExecutorConfig) -> None:
 
 
 class LocalExecutor:
-    """Tasks in this process, or in ``workers`` spawned processes; outcomes in argument order."""
+    """Tasks in this process, or in ``workers`` spawned processes; outcomes in argument order.
+
+    The processes are spawned by the first ``imap`` with more than one task and serve every later
+    ``imap`` of the executor (several jobs can share them: a spawn imports the task's modules anew,
+    seconds on a busy machine); they end with the executor.
+    """
 
     def __init__(self, config: ExecutorConfig) -> None:
         self.config = config
         self._stack = contextlib.ExitStack()
+        self._pool: Any = None
 
     def __enter__(self) -> LocalExecutor:
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self._stack.close()  # terminates a pool whose tasks were not all consumed
+        self._pool = None
 
     def imap(self, fn: Callable[[Any, Any], Any], args: Iterable[Any], shared: Any = None) -> Iterator[Outcome]:
         """``fn(shared, arg)`` for every arg, yielded in order as :class:`Outcome`."""
@@ -193,9 +200,10 @@ class LocalExecutor:
                 value, failure = _guarded(fn, shared, arg)
                 yield Outcome(i, arg, value, failure)
             return
-        ctx = mp.get_context("spawn")  # embree, open3d and libigl hold threads; never fork them
-        pool = self._stack.enter_context(ctx.Pool(processes=self.config.workers))
-        results = pool.imap(functools.partial(_guarded, fn, shared), args, chunksize=1)
+        if self._pool is None:
+            ctx = mp.get_context("spawn")  # embree, open3d and libigl hold threads; never fork them
+            self._pool = self._stack.enter_context(ctx.Pool(processes=self.config.workers))
+        results = self._pool.imap(functools.partial(_guarded, fn, shared), args, chunksize=1)
         for i, (arg, (value, failure)) in enumerate(zip(args, results)):
             yield Outcome(i, arg, value, failure)
 

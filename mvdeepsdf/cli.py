@@ -125,7 +125,7 @@ def fit_latents_cmd(
     threads: Annotated[int, typer.Option(min=0, help="torch CPU threads (0: torch's default); 1 is often fastest on a busy machine.")] = 0,
     executor: Annotated[str, typer.Option("--executor", help="Where batches are fitted: local (this process) or ray (CPU tasks on a Ray cluster).")] = "local",
     ray_address: Annotated[str | None, typer.Option("--ray-address", help="Address of a running Ray cluster (auto, HOST:6379, ray://HOST:10001); default: start Ray here with --workers CPUs.")] = None,
-    workers: Annotated[int, typer.Option(min=1, help="--executor ray without --ray-address: CPUs of the Ray runtime started here.")] = 1,
+    workers: Annotated[int, typer.Option(min=1, help="local: processes fitting the batches on the CPU, one torch thread each (1: this process); --executor ray without --ray-address: CPUs of the Ray runtime started here.")] = 1,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete the output folder first.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:

@@ -17,7 +17,7 @@ import dataclasses
 import json
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -26,6 +26,7 @@ from data_manifests import DatasetDefinition, load_dataset_definition
 from pipelines.presets import PipelineConfig
 
 if TYPE_CHECKING:
+    from data_manifests import ExecutorConfig
     from mvdeepsdf.evaluation.scoring import EvalConfig
     from mvdeepsdf.fitting import FitProtocol
     from pcgen.render import RenderConfig
@@ -38,6 +39,10 @@ __all__ = [
     "render_config",
     "render_configs",
     "fitting_protocol",
+    "torch_workers",
+    "training_processes",
+    "fit_executor",
+    "open_workers",
     "eval_config",
     "progress_step",
     "count_logger",
@@ -72,6 +77,10 @@ class RunContext:
     """The resolved pipeline config."""
     out: Path
     """The run folder DIR."""
+    workers: Any = field(default=None, compare=False, repr=False)
+    """An open executor of :func:`torch_workers` spawned processes that every latent-fitting and meshing job
+    of the run shares (spawned once, at the first such job; :func:`pipelines.run.run_pipeline` opens it), or
+    None: each job spawns its own (when ``torch_workers`` > 1) or runs in this process."""
 
     def path(self, *parts: str) -> Path:
         """A path under DIR."""
@@ -143,6 +152,59 @@ def fitting_protocol(ctx: RunContext) -> FitProtocol:
         p = dataclasses.replace(p, name=f"{p.name}_{c.fit_iterations}", iterations=c.fit_iterations,
                                 min_iterations=min(p.min_iterations, c.fit_iterations))
     return p
+
+
+def torch_workers(ctx: RunContext) -> int:
+    """Processes of the run's latent-fitting and meshing jobs: the config's ``torch_workers`` on the CPU, 1
+    (this process) on a GPU."""
+    return _torch_workers(ctx.config)
+
+
+def _torch_workers(c: PipelineConfig) -> int:
+    if c.torch_workers <= 1:
+        return 1
+    from mvdeepsdf.runtime.runs import resolve_device
+
+    return c.torch_workers if resolve_device(c.device).type == "cpu" else 1
+
+
+def training_processes(ctx: RunContext) -> int:
+    """Ranks of the run's training stages: the config's ``train_processes``, but on CUDA at most one per
+    visible GPU (a preset's 2 CPU ranks, e.g. ``cpu``'s, on a one-GPU machine train on that GPU alone)."""
+    c = ctx.config
+    if c.train_processes <= 1:
+        return 1
+    from mvdeepsdf.runtime.runs import resolve_device
+
+    if resolve_device(c.device).type != "cuda":
+        return c.train_processes
+    import torch
+
+    n = min(c.train_processes, torch.cuda.device_count())
+    if n < c.train_processes:
+        log.warning("train_processes %d: only %d GPU(s) visible, training on %d", c.train_processes, n, n)
+    return max(n, 1)
+
+
+def fit_executor(ctx: RunContext) -> ExecutorConfig:
+    """Where the run's latent-fitting jobs fit their batches: in :func:`torch_workers` spawned processes of
+    one torch thread each when that is > 1 (the same latents, bit for bit, as this process with
+    ``threads = 1``: :mod:`mvdeepsdf.fitting.job`; the run's shared :attr:`RunContext.workers` when open),
+    else in this process."""
+    from data_manifests import ExecutorConfig
+
+    return ExecutorConfig(workers=torch_workers(ctx))
+
+
+def open_workers(config: PipelineConfig) -> Any:
+    """The executor of a run's :attr:`RunContext.workers` (a context manager; its processes spawn at its first
+    job with more than one task), or None where :func:`torch_workers` is 1."""
+    workers = _torch_workers(config)
+    if workers <= 1:
+        return None
+    from mvdeepsdf.meshing.job import open_mesh_workers
+
+    return open_mesh_workers(workers)
 
 
 def eval_config(ctx: RunContext) -> EvalConfig:

@@ -1,8 +1,8 @@
 """Presets of the end-to-end pipeline: one frozen config per machine size, in a registry.
 
-``ci`` runs in minutes on 2 CPU cores (`make demo`), ``cpu`` in one to two hours on
-2 cores (the run whose numbers docs/benchmarks.md reports), ``paper`` uses the reference sizes (a GPU
-job). Variants come from :func:`pipeline_preset` with overrides (``dataclasses.replace``).
+``ci`` runs in minutes on 2 CPU cores (`make demo`), ``cpu`` in about 55 minutes on a quiet 2-core VM and
+about 100 on a busy one (estimated; the run whose numbers docs/benchmarks.md reports), ``paper`` uses the
+reference sizes (a GPU job). Variants come from :func:`pipeline_preset` with overrides (``dataclasses.replace``).
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ class PipelineConfig:
     """Cap on the fitting iterations per latent; None: the protocol's."""
     fit_batch: int = 16
     """Latents optimised together."""
+
     mv_epochs: int = 20
     """MV-DeepSDF epochs (the paper: 20)."""
     mv_lr: float = 1e-5
@@ -89,9 +90,16 @@ class PipelineConfig:
     """Worker processes of the render and SDF jobs."""
     threads: int = 0
     """torch CPU threads (0: torch's default; per process under ``train_processes``)."""
+    torch_workers: int = 1
+    """Processes of the latent-fitting and meshing jobs (latents, reconstruct, studies, real) on the CPU: > 1 fits
+    their batches and makes their meshes in that many spawned processes of one torch thread each (no step waits
+    for another, so they keep a busy machine's cores working where threads stall on each other): the same
+    latents and meshes as this process with ``threads = 1`` (:func:`pipelines.context.torch_workers`; 1 on a
+    GPU); not part of any stage's hash."""
     train_processes: int = 1
     """Processes of the decoder and MV-DeepSDF training stages: > 1 runs them under torchrun
-    (DistributedDataParallel, :mod:`pipelines.torchrun`); not part of any stage's hash."""
+    (DistributedDataParallel, :mod:`pipelines.torchrun`; on CUDA at most one per visible GPU:
+    :func:`pipelines.context.training_processes`); not part of any stage's hash."""
     device: str = "auto"
     """``auto``, ``cpu`` or ``cuda[:i]`` for training, fitting and meshing."""
     seed: int = 0
@@ -106,7 +114,7 @@ class PipelineConfig:
         bad = sorted((set(self.ablations) - set(MV_VARIANTS)) | ({"full"} & set(self.ablations)))
         if bad:
             raise ValueError(f"ablations {bad}: choose among {[v for v in MV_VARIANTS if v != 'full']}")
-        for name in ("sdf_samples", "fit_batch", "mv_epochs", "mv_feature_size", "mv_first_width", "mv_points",
+        for name in ("sdf_samples", "fit_batch", "torch_workers", "mv_epochs", "mv_feature_size", "mv_first_width", "mv_points",
                      "mesh_resolution", "chamfer_points", "workers", "train_processes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -147,15 +155,19 @@ PIPELINE_PRESETS: dict[str, PipelineConfig] = {
         fit_iterations=80, mv_epochs=30, mv_lr=1e-3, mv_feature_size=128, mv_first_width=64, mv_points=128,
         mv_val_fraction=0.0, mv_head_init="mean_latent", mesh_resolution=64, chamfer_points=10_000, threads=1,
     ),
-    # About an hour on 2 CPU cores (estimated): 48 vehicles, the CPU decoder with its training preset's
-    # epochs (about 1 s each for 36 shapes at 6 x 128), about 620 latents to fit (20-40 minutes on a busy VM).
+    # 48 vehicles, the CPU decoder with its training preset's 1000 epochs (2.5 s each for 36 shapes at 6 x 128
+    # on one core), 588 latents to fit and 528 meshes to make. Both cores without threads that wait on each
+    # other: the decoder and MV-DeepSDF train on two torchrun ranks of one thread (1.4x on a quiet VM, 0.9x
+    # on a busy one, where two threads lose 0.6x), and the latents and meshes are made in two processes of
+    # one thread (torch_workers: the same bits as one process). Estimated about 55 minutes on a quiet 2-core
+    # VM, about 100 on a busy one (docs/benchmarks.md, "Where the cpu pipeline's time goes").
     # MV-DeepSDF starts at the mean-latent baseline (mv_head_init): with 36 training vehicles the paper's
     # default initialisation never learns to pass the sweep latents through (docs/benchmarks.md).
     "cpu": PipelineConfig(
         name="cpu", dataset="procedural_cpu", sdf_samples=100_000, decoder_preset="cpu",
         mv_epochs=40, mv_lr=3e-4, mv_feature_size=512, mv_first_width=128, mv_points=256, mv_head_init="mean_latent",
         mesh_resolution=128,
-        chamfer_points=30_000, threads=1,
+        chamfer_points=30_000, threads=1, torch_workers=2, train_processes=2,
     ),
     # Real shapes: the cpu preset's models on the 79 ApolloCar3D CAD cars (63 train, 16 test). These meshes are
     # open, so the SDF signs of each training car are checked by a flood fill and the cars that fail it (5 of 79
@@ -165,7 +177,7 @@ PIPELINE_PRESETS: dict[str, PipelineConfig] = {
         name="apollo", dataset="apollo_cars", sdf_samples=100_000, sdf_sign_check=0.01, decoder_preset="cpu",
         decoder_epochs=600, mv_epochs=40, mv_lr=3e-4, mv_feature_size=512, mv_first_width=128, mv_points=256,
         mv_head_init="mean_latent", study_sweep_counts=(), study_points=(), mesh_resolution=128,
-        chamfer_points=30_000, threads=1,
+        chamfer_points=30_000, threads=1, torch_workers=2,
     ),
     # The reference sizes (a GPU job).
     "paper": PipelineConfig(

@@ -49,9 +49,11 @@ from pipelines.context import (
     StageError,
     count_logger,
     eval_config,
+    fit_executor,
     fitting_protocol,
     method_logger,
     mv_methods,
+    torch_workers,
 )
 
 __all__ = ["DENSEST_SINGLE", "REAL_CSV", "REAL_MD", "REAL_FIELDS", "real_config", "run_real", "check_real", "real_markdown"]
@@ -159,8 +161,9 @@ def _fit(ctx: RunContext, sweeps: Path, out: Path) -> dict[str, Path]:
     folders = {}
     for name, stacked in (("sweep", False), ("stacked", True)):
         config = FitJobConfig(sweeps=sweeps, decoder=ctx.path("decoder"), out=out / name, protocol=fitting_protocol(ctx),
-                              stacked=stacked, batch=ctx.config.fit_batch, device=ctx.config.device, seed=ctx.config.seed)
-        run_fit_job(config, on_progress=count_logger(f"real latents {name}"))
+                              stacked=stacked, batch=ctx.config.fit_batch, device=ctx.config.device, seed=ctx.config.seed,
+                              executor=fit_executor(ctx))
+        run_fit_job(config, on_progress=count_logger(f"real latents {name}"), executor=ctx.workers)
         folders[name] = out / name
     return folders
 
@@ -172,9 +175,9 @@ def _reconstruct(ctx: RunContext, sweeps: Path, latents: dict[str, Path], out: P
     config = ReconstructConfig(
         sweeps=sweeps, decoder=ctx.path("decoder"), out=out, models=tuple(ModelSpec(m, ctx.path("mv", m)) for m in mv_methods(c)),
         latents=latents["sweep"], stacked_latents=latents["stacked"], resolution=c.mesh_resolution, batch=c.fit_batch,
-        device=c.device, seed=c.seed,
+        device=c.device, seed=c.seed, workers=torch_workers(ctx),
     )
-    reconstruct(config, progress=method_logger("real reconstruct"))
+    reconstruct(config, progress=method_logger("real reconstruct"), executor=ctx.workers)
     folders = dict(read_reconstruction(out))
     return [(m, folders[m]) for m in (*METHOD_ORDER, *mv_methods(c))]
 

@@ -16,6 +16,7 @@ of the training processes does).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import shutil
@@ -27,7 +28,7 @@ from typing import Any
 from data_manifests import config_hash, write_json_atomic
 from data_manifests.lock import hold_folder_lock
 from pipelines.presets import PipelineConfig
-from pipelines.context import PipelineError, RunContext, StageError
+from pipelines.context import PipelineError, RunContext, StageError, open_workers
 from pipelines.stages import STAGE_NAMES, STAGES, Stage
 
 __all__ = ["PIPELINE_FILE", "STAMPS_DIR", "PipelineError", "StageRecord", "PipelineResult", "stage_hashes", "run_pipeline"]
@@ -122,9 +123,12 @@ def run_pipeline(
     if until is not None and until not in names:
         raise ValueError(f"unknown stage {until!r}; stages: {', '.join(STAGE_NAMES)}")
     t_start = time.perf_counter()
-    ctx = RunContext(config=config, out=Path(out))
-    ctx.out.mkdir(parents=True, exist_ok=True)
-    with hold_folder_lock(ctx.out, "pipeline run"):  # one pipeline per DIR; the jobs lock their stage folders
+    Path(out).mkdir(parents=True, exist_ok=True)
+    # One pipeline per DIR (the jobs lock their stage folders); one set of worker processes for the run's
+    # latent-fitting and meshing jobs (torch_workers), spawned at the first of them.
+    with hold_folder_lock(Path(out), "pipeline run"), contextlib.ExitStack() as stack:
+        workers = open_workers(config)
+        ctx = RunContext(config=config, out=Path(out), workers=None if workers is None else stack.enter_context(workers))
         _write_json(ctx.path(PIPELINE_FILE), config.to_dict())
         if config.threads > 0:
             import torch

@@ -40,11 +40,14 @@ from pipelines.context import (
     StageError,
     count_logger,
     eval_config,
+    fit_executor,
     fitting_protocol,
     method_logger,
     mv_methods,
     progress_step,
     render_configs,
+    torch_workers,
+    training_processes,
 )
 from pipelines.presets import PipelineConfig
 from pipelines.torchrun import train_under_torchrun
@@ -248,10 +251,10 @@ def _decoder_run(ctx: RunContext) -> dict[str, Any]:
             log.info("decoder: epoch %d/%d, loss %.5f", stats.epoch, stats.epochs, stats.loss)
 
     resume = ctx.path("decoder", CHECKPOINT_FILE).is_file()  # an interrupted run of this config
-    if ctx.config.train_processes > 1:
+    if training_processes(ctx) > 1:
         job = {"job": "decoder", "sdf": str(ctx.path("sdf")), "run": str(ctx.path("decoder")), "config": cfg.to_dict(),
                "resume": resume}
-        return train_under_torchrun("decoder", [job], ctx.config.train_processes, ctx.path(LAUNCH_DIR), ctx.config.threads)[0]
+        return train_under_torchrun("decoder", [job], training_processes(ctx), ctx.path(LAUNCH_DIR), ctx.config.threads)[0]
     result = train_decoder(ctx.path("sdf"), ctx.path("decoder"), cfg, resume=resume, on_epoch=on_epoch)
     return {"decoder_id": result.decoder_id, "final_loss": result.final_loss, "shapes": len(result.instance_ids)}
 
@@ -288,9 +291,9 @@ def _latents_run(ctx: RunContext) -> dict[str, Any]:
         config = FitJobConfig(
             sweeps=ctx.path("sweeps", sweeps), decoder=ctx.path("decoder"), out=ctx.path("latents", name),
             protocol=fitting_protocol(ctx), stacked=stacked, batch=ctx.config.fit_batch, device=ctx.config.device,
-            seed=ctx.config.seed, splits=splits,
+            seed=ctx.config.seed, splits=splits, executor=fit_executor(ctx),
         )
-        s = run_fit_job(config, on_progress=count_logger(f"latents {name}"))
+        s = run_fit_job(config, on_progress=count_logger(f"latents {name}"), executor=ctx.workers)
         out[name] = {"latents": s.latents, "vehicles": s.instances, "skipped_sweeps": len(s.failures)}
     return out
 
@@ -329,8 +332,8 @@ def _mv_run(ctx: RunContext) -> dict[str, Any]:
                         "latents": str(ctx.path("latents", spec["latents"])), "targets": str(ctx.path("decoder", "latents")),
                         "run": str(ctx.path("mv", method)), "config": _mv_train_config(ctx, spec["variant"]).to_dict(),
                         "device": ctx.config.device, "resume": True}
-    if ctx.config.train_processes > 1:  # one torchrun launch trains every model
-        results = train_under_torchrun("train_mv", list(jobs.values()), ctx.config.train_processes, ctx.path(LAUNCH_DIR),
+    if training_processes(ctx) > 1:  # one torchrun launch trains every model
+        results = train_under_torchrun("train_mv", list(jobs.values()), training_processes(ctx), ctx.path(LAUNCH_DIR),
                                        ctx.config.threads)
         return {method: r for method, r in zip(jobs, results) if r}
     out = {}
@@ -366,12 +369,13 @@ def _reconstruct_job(ctx: RunContext):
         models=tuple(ModelSpec(m, ctx.path("mv", m)) for m in mv_methods(c)),
         latents=ctx.path("latents", "sweep"), stacked_latents=ctx.path("latents", "stacked"),
         resolution=c.mesh_resolution, split="test", batch=c.fit_batch, device=c.device, seed=c.seed,
+        workers=torch_workers(ctx),
     )
 
 
 def _reconstruct_config(ctx: RunContext) -> dict[str, Any]:
     d = _reconstruct_job(ctx).to_dict()
-    for k in ("sweeps", "decoder", "out", "latents", "stacked_latents", "device", "batch"):
+    for k in ("sweeps", "decoder", "out", "latents", "stacked_latents", "device", "batch", "workers"):
         d.pop(k, None)
     d["models"] = [m["name"] for m in d["models"]]
     return d
@@ -380,7 +384,7 @@ def _reconstruct_config(ctx: RunContext) -> dict[str, Any]:
 def _reconstruct_run(ctx: RunContext) -> dict[str, Any]:
     from mvdeepsdf.evaluation.reconstruction import reconstruct
 
-    result = reconstruct(_reconstruct_job(ctx), progress=method_logger("reconstruct"))
+    result = reconstruct(_reconstruct_job(ctx), progress=method_logger("reconstruct"), executor=ctx.workers)
     empty = {m.name: m.empty for m in result.methods if m.empty}
     if empty:
         log.warning("reconstruct: latents without a surface: %s", empty)

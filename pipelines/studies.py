@@ -3,7 +3,11 @@
 - Sweeps per vehicle: the test vehicles are rendered again with ``max(study_sweep_counts)``
   sweeps (the same LiDAR and pose protocol), per-sweep latents are fitted once, and each count k
   uses the first k sweeps and their latents. The paper: MV-DeepSDF's ACD 3.47 / 3.36 / 3.32 for
-  3 / 6 / 9 sweeps.
+  3 / 6 / 9 sweeps. The first k sweeps' codes are those of the most sweeps' setting, so their
+  single-sweep meshes are made once, there, and copied into the smaller settings
+  (:func:`mvdeepsdf.meshing.job.seed_meshes`: the same files a meshing of their own writes). (The
+  main render's sweeps are not the first sweeps of this one: a vehicle's poses are drawn per
+  count, so no latent of the ``latents`` stage is one of these.)
 - Points per sweep: every test sweep of the main render is reduced to p points by farthest point
   sampling *before* anything sees it, so the per-sweep latents are fitted on p points and
   MV-DeepSDF reads p points (the paper: with 128 instead of 256 points DeepSDF goes from 6.26 to
@@ -30,7 +34,16 @@ from pathlib import Path
 from typing import Any
 
 from data_manifests import write_bytes_atomic
-from pipelines.context import RunContext, StageError, count_logger, eval_config, fitting_protocol, render_configs
+from pipelines.context import (
+    RunContext,
+    StageError,
+    count_logger,
+    eval_config,
+    fit_executor,
+    fitting_protocol,
+    render_configs,
+    torch_workers,
+)
 
 __all__ = ["STUDY_METHODS", "STUDIES_CSV", "STUDIES_MD", "studies_config", "run_studies", "check_studies"]
 
@@ -56,7 +69,8 @@ def _fit(ctx: RunContext, sweeps: Path, out: Path, label: str) -> None:
 
     c = ctx.config
     run_fit_job(FitJobConfig(sweeps=sweeps, decoder=ctx.path("decoder"), out=out, protocol=fitting_protocol(ctx),
-                             batch=c.fit_batch, device=c.device, seed=c.seed), on_progress=count_logger(f"studies {label} latents"))
+                             batch=c.fit_batch, device=c.device, seed=c.seed, executor=fit_executor(ctx)),
+                on_progress=count_logger(f"studies {label} latents"), executor=ctx.workers)
 
 
 def _score(ctx: RunContext, folder: Path, sweeps: Path, latents: Path, label: str, *,
@@ -70,9 +84,9 @@ def _score(ctx: RunContext, folder: Path, sweeps: Path, latents: Path, label: st
         sweeps=sweeps, decoder=ctx.path("decoder"), out=folder / "reconstruct",
         models=(ModelSpec("mvdeepsdf", ctx.path("mv", "mvdeepsdf")),), latents=latents,
         baselines=("deepsdf_best_single", "mean_latent"), resolution=c.mesh_resolution, max_sweeps=max_sweeps,
-        points_per_sweep=points, batch=c.fit_batch, device=c.device, seed=c.seed,
+        points_per_sweep=points, batch=c.fit_batch, device=c.device, seed=c.seed, workers=torch_workers(ctx),
     )
-    reconstruct(job)
+    reconstruct(job, executor=ctx.workers)
     meshes = dict(read_reconstruction(folder / "reconstruct"))
     result = evaluate([(m, meshes[m]) for m in STUDY_METHODS], folder / "evaluate", dataclasses.replace(eval_config(ctx), figures=0),
                       gt_meshes=ctx.path("meshes"), sweeps=sweeps)
@@ -83,9 +97,15 @@ def _score(ctx: RunContext, folder: Path, sweeps: Path, latents: Path, label: st
     return rows
 
 
+def _single_meshes(folder: Path) -> Path:
+    """The single-sweep meshes of a study setting (what :func:`_score`'s reconstruction writes)."""
+    return folder / "reconstruct" / "deepsdf_best_single" / "meshes"
+
+
 def run_studies(ctx: RunContext) -> dict[str, Any]:
     """Write every study setting and the tables (see the module docstring)."""
     from mvdeepsdf.data.subsets import subset_latents, subset_sweeps
+    from mvdeepsdf.meshing.job import seed_meshes
     from pcgen.job import render_dataset
 
     c = ctx.config
@@ -101,12 +121,18 @@ def run_studies(ctx: RunContext) -> dict[str, Any]:
         if s.failures:
             raise StageError(f"studies render: {len(s.failures)} vehicles failed, e.g. {s.failures[0]}")
         _fit(ctx, root / "sweeps" / "render", root / "sweeps" / "latents", f"{most} sweeps")
-        for k in sorted(c.study_sweep_counts):
+        scored: dict[int, list[dict[str, Any]]] = {}
+        for k in sorted(set(c.study_sweep_counts), reverse=True):  # the most sweeps first: its single-sweep meshes serve all
             folder = root / "sweeps" / f"k{k}"
             sub = subset_sweeps(root / "sweeps" / "render", folder / "sweeps", max_sweeps=k)
             subset_latents(root / "sweeps" / "latents", folder / "latents", sub.keys)
-            for r in _score(ctx, folder, folder / "sweeps", folder / "latents", f"{k} sweeps", max_sweeps=k):
-                rows.append({"study": "sweeps_per_vehicle", "setting": k, **r})
+            if k != most:
+                keys = set(sub.keys)
+                seed_meshes(_single_meshes(root / "sweeps" / f"k{most}"), _single_meshes(folder),
+                            lambda r: (r.instance_id, r.sweep_index) in keys)
+            scored[k] = _score(ctx, folder, folder / "sweeps", folder / "latents", f"{k} sweeps", max_sweeps=k)
+        for k in sorted(c.study_sweep_counts):
+            rows += [{"study": "sweeps_per_vehicle", "setting": k, **r} for r in scored[k]]
     for p in sorted(c.study_points, reverse=True):
         folder = root / "points" / f"p{p}"
         subset_sweeps(ctx.path("sweeps", "waymo"), folder / "sweeps", points=p, split="test")

@@ -6,10 +6,13 @@ decoder, rendered with another sensor (default ``kitti_fitted``, fitted to KITTI
 fit-sensor``), then reconstructs and scores the run's real vehicles with it exactly as the real
 stage does (same chosen sweeps, same per-sweep and stacked latents, same ground truth):
 
-    python scripts/study_training_sensor.py --run out/apollo [--lidar kitti_fitted] [--out RUN/sensor_study]
+    python scripts/study_training_sensor.py --run out/apollo [--lidar kitti_fitted] [--mv-seed 0] [--out RUN/sensor_study]
 
-Writes OUT/<lidar>/ (sweeps, latents, mv, reconstruct, evaluate) and prints the real table's rows of
-the run's MV-DeepSDF and of the new model.
+Writes OUT/<lidar>/ (sweeps, latents, mv, reconstruct, evaluate; with ``--mv-seed N`` other than the run's
+seed, the model and its scores in OUT/<lidar>/seed<N>/, the sweeps and latents shared) and prints the real
+table's rows of the run's MV-DeepSDF and of the new model. The sweeps and latents depend only on the sensor
+(render and fitting keep the run's seed), so a second training seed reuses them; with ``--lidar`` the run's
+own training sensor they are the run's own (same bytes), read from the run instead of made again.
 """
 
 from __future__ import annotations
@@ -36,20 +39,27 @@ def main() -> None:
     ap.add_argument("--run", type=Path, required=True, help="a finished apollo run with --real")
     ap.add_argument("--lidar", default="kitti_fitted", help="the training sensor (a preset or a sensor file)")
     ap.add_argument("--out", type=Path, default=None, help="default: RUN/sensor_study")
+    ap.add_argument("--mv-seed", type=int, default=None, help="seed of MV-DeepSDF's training (default: the run's)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
 
     ctx = RunContext(PipelineConfig.from_dict(json.loads((args.run / "pipeline.json").read_text())), args.run)
-    out = (args.out or args.run / "sensor_study") / Path(args.lidar).stem
-    train = ctx.items("train")
-    render_dataset(train, render_config(ctx.definition, lidar=args.lidar), out / "sweeps", workers=ctx.config.workers,
-                   splits={it.instance_id: "train" for it in train})
-    run_fit_job(FitJobConfig(sweeps=out / "sweeps", decoder=ctx.path("decoder"), out=out / "latents",
-                             protocol=fitting_protocol(ctx), batch=ctx.config.fit_batch, seed=ctx.config.seed),
-                on_progress=count_logger("latents"))
-    name = f"mvdeepsdf_{Path(args.lidar).stem}"
-    train_mv(out / "sweeps", out / "latents", ctx.path("decoder", "latents"), out / "mv", _mv_train_config(ctx, "full"),
-             device=ctx.config.device, resume=True)
+    data = (args.out or args.run / "sensor_study") / Path(args.lidar).stem
+    seed = ctx.config.seed if args.mv_seed is None else args.mv_seed
+    out = data if seed == ctx.config.seed else data / f"seed{seed}"
+    if args.lidar == ctx.definition.lidar:
+        sweeps, latents = ctx.path("sweeps", "waymo"), ctx.path("latents", "sweep")
+    else:
+        sweeps, latents = data / "sweeps", data / "latents"
+        train = ctx.items("train")
+        render_dataset(train, render_config(ctx.definition, lidar=args.lidar), sweeps, workers=ctx.config.workers,
+                       splits={it.instance_id: "train" for it in train})
+        run_fit_job(FitJobConfig(sweeps=sweeps, decoder=ctx.path("decoder"), out=latents,
+                                 protocol=fitting_protocol(ctx), batch=ctx.config.fit_batch, seed=ctx.config.seed),
+                    on_progress=count_logger("latents"))
+    name = f"mvdeepsdf_{Path(args.lidar).stem}" + ("" if out is data else f"_seed{seed}")
+    train_mv(sweeps, latents, ctx.path("decoder", "latents"), out / "mv",
+             dataclasses.replace(_mv_train_config(ctx, "full"), seed=seed), device=ctx.config.device, resume=True)
     real = ctx.path("real")
     reconstruct(ReconstructConfig(
         sweeps=real / "sweeps", decoder=ctx.path("decoder"), out=out / "reconstruct", models=(ModelSpec(name, out / "mv"),),

@@ -460,6 +460,25 @@ def test_split_filter_fits_only_those_vehicles(tmp_path, tiny_run):
     assert m_all.config_hash != m_test.config_hash and [s["instance_id"] for s in m_test.sources] == [SPHERE, CAPSULE]
 
 
+def test_worker_processes_fit_the_latents_of_this_process(tmp_path, tiny_run):
+    """Two local worker processes (one torch thread each) write the shards, byte for byte, that this
+    process writes on one thread (as this module's tests run), with batches that span vehicles."""
+    from conftest import shard_digests
+    from data_manifests import ExecutorConfig
+
+    sweeps = write_sweep_folder(tmp_path / "sweeps", [SPHERE, BOX, CAPSULE], sweeps=2, empty={(CAPSULE, 0)})
+    common = dict(sweeps=sweeps, decoder=tiny_run, batch=2, device="cpu", max_rows=3,
+                  protocol=dataclasses.replace(fit_protocol("fast"), iterations=30))
+    here = run_fit_job(FitJobConfig(out=tmp_path / "here", **common))
+    two = run_fit_job(FitJobConfig(out=tmp_path / "two", executor=ExecutorConfig(workers=2), **common))
+    assert here.fitted == two.fitted == 5 and here.device == "cpu" and two.device == "local, 2 processes (cpu)"
+    assert shard_digests(tmp_path / "two") == shard_digests(tmp_path / "here")
+    assert Manifest.load(tmp_path / "two").failures == Manifest.load(tmp_path / "here").failures  # the empty sweep
+    if torch.cuda.is_available():  # worker processes fit on the CPU only
+        with pytest.raises(ValueError, match="local worker processes fit on the CPU"):
+            run_fit_job(FitJobConfig(out=tmp_path / "gpu", executor=ExecutorConfig(workers=2), **{**common, "device": "cuda"}))
+
+
 def test_job_errors_write_nothing(tmp_path, tiny_run):
     sweeps = write_sweep_folder(tmp_path / "nan", [SPHERE, BOX], sweeps=2, nan=(SPHERE, 1))
     out = tmp_path / "out"

@@ -17,7 +17,7 @@ from data_manifests import ShardWriter, latents_kind
 from mvdeepsdf.cli import app
 from mvdeepsdf.decoder.network import DeepSDFDecoder, decoder_preset
 from mvdeepsdf.data.latents import write_latents
-from mvdeepsdf.meshing.job import MeshJobConfig, MeshJobError, mesh_latents, read_latent_rows
+from mvdeepsdf.meshing.job import MeshJobConfig, MeshJobError, mesh_latents, read_latent_rows, seed_meshes
 from mvdeepsdf.meshing.extract import (
     MeshingConfig,
     NoSurfaceError,
@@ -319,6 +319,59 @@ def test_mesh_job_collisions_filters_and_empty(tmp_path, run_dir):
     assert not (tmp_path / "e" / "car-a.ply").exists()
     rows = read_latent_rows(shard)
     assert rows[0].sweep_index is None and rows[0].latent.shape == (16,)
+
+
+def test_worker_processes_make_the_meshes_of_this_process(tmp_path, run_dir):
+    """workers = 2: two spawned processes of one torch thread make the files this process makes on one."""
+    run, decoder_id = run_dir
+    shard = _latent_shard(tmp_path / "lat", [("car-a", 0, "sweep", 1), ("car-a", 1, "sweep", 2), ("car-b", None, "predicted", 3)],
+                          decoder_id=decoder_id)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        here = mesh_latents(shard, run, tmp_path / "here", MeshJobConfig(meshing=MeshingConfig(resolution=24), device="cpu"))
+    finally:
+        torch.set_num_threads(before)
+    two = mesh_latents(shard, run, tmp_path / "two", MeshJobConfig(meshing=MeshingConfig(resolution=24), device="cpu", workers=2))
+    assert [r.file for r in two] == [r.file for r in here] and all(r.file for r in here)
+    assert [(r.evaluations, r.faces) for r in two] == [(r.evaluations, r.faces) for r in here]
+    for r in here:
+        assert (tmp_path / "two" / r.file).read_bytes() == (tmp_path / "here" / r.file).read_bytes(), r.file
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        MeshJobConfig(workers=0)
+
+
+def test_seeded_meshes_are_kept_and_equal_meshing_again(tmp_path, run_dir, caplog):
+    """seed_meshes copies a finished job's meshes into another folder: a job there keeps those of its rows
+    (no evaluation spent on them) and meshes the rest, and its files are a fresh job's, byte for byte."""
+    run, decoder_id = run_dir
+    rows = [("car-a", 0, "sweep", 1), ("car-a", 1, "sweep", 2), ("car-a", 2, "sweep", 3), ("car-b", 0, "sweep", 4)]
+    job = MeshJobConfig(meshing=MeshingConfig(resolution=24), device="cpu")
+    every = _latent_shard(tmp_path / "every", rows, decoder_id=decoder_id)
+    mesh_latents(every, run, tmp_path / "all", job)
+    fewer = _latent_shard(tmp_path / "fewer", [rows[0], rows[1], rows[3]], decoder_id=decoder_id)  # the same codes
+    fresh = mesh_latents(fewer, run, tmp_path / "fresh", job)
+    rows_b = [("car-b", 0, "sweep", 5)]  # another code under a copied file's name: its mesh is made again
+    other = _latent_shard(tmp_path / "other", [rows[0], rows[1], *rows_b], decoder_id=decoder_id)
+    pick = lambda r: r.instance_id == "car-a" and r.sweep_index < 2 or r.instance_id == "car-b"  # noqa: E731
+    assert seed_meshes(tmp_path / "all", tmp_path / "seeded", pick) == 3
+    assert seed_meshes(tmp_path / "all", tmp_path / "seeded_other", pick) == 3
+    seeded = mesh_latents(fewer, run, tmp_path / "seeded", job)
+    assert [r.kept for r in seeded] == [True, True, True] and [r.file for r in seeded] == [r.file for r in fresh]
+    for r in fresh:
+        assert (tmp_path / "seeded" / r.file).read_bytes() == (tmp_path / "fresh" / r.file).read_bytes()
+    report = json.loads((tmp_path / "seeded" / "meshing.json").read_text())
+    assert not (tmp_path / "seeded" / "meshing.partial.json").exists() and len(report["meshes"]) == 3
+    redone = mesh_latents(other, run, tmp_path / "seeded_other", job)
+    assert [r.kept for r in redone] == [True, True, False]
+    direct = mesh_latents(_latent_shard(tmp_path / "b5", rows_b, decoder_id=decoder_id), run, tmp_path / "b5m", job)
+    assert (tmp_path / "seeded_other" / "car-b_sweep0.ply").read_bytes() == (tmp_path / "b5m" / "car-b_sweep0.ply").read_bytes()
+    with pytest.raises(MeshJobError, match="no finished meshing job"):
+        seed_meshes(tmp_path / "nowhere", tmp_path / "x", pick)
+    (tmp_path / "all" / "car-a_sweep0.ply").write_bytes(b"damaged")
+    with pytest.raises(MeshJobError, match="bytes differ from its record"):
+        seed_meshes(tmp_path / "all", tmp_path / "y", pick)
+    assert direct[0].file == "car-b_sweep0.ply"
 
 
 # -- closed at the grid's faces: outside the grid counts as outside --------------------------------

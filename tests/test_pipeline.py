@@ -202,6 +202,51 @@ def test_real_stage_on_two_kitti_tracks(run, tmp_path):
 
 
 @pytest.mark.slow
+def test_torch_workers_fit_and_mesh_the_same(run, tmp_path):
+    """torch_workers = 2 fits the latents and makes the meshes in two processes: the latents shards and the
+    mesh files of one process (threads = 1), and the same results."""
+    from conftest import shard_digests
+
+    config, out, _ = run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    (copy / "stages" / "latents.json").unlink()
+    shutil.rmtree(copy / "latents")
+    for stage in ("reconstruct", "evaluate"):
+        (copy / "stages" / f"{stage}.json").unlink()
+    shutil.rmtree(copy / "reconstruct")
+    result = run_pipeline(dataclasses.replace(config, torch_workers=2), copy, until="evaluate")
+    assert result.ran == ("latents", "reconstruct", "evaluate")  # torch_workers is in no stage's hash
+    for name in ("sweep", "stacked", "vdc_sweep"):
+        assert shard_digests(copy / "latents" / name) == shard_digests(out / "latents" / name), name
+    meshes = sorted(p.relative_to(out) for p in (out / "reconstruct").rglob("*.ply"))
+    assert meshes and meshes == sorted(p.relative_to(copy) for p in (copy / "reconstruct").rglob("*.ply"))
+    for m in meshes:
+        assert (copy / m).read_bytes() == (out / m).read_bytes(), m
+    assert (copy / "evaluate" / "results.csv").read_bytes() == (out / "evaluate" / "results.csv").read_bytes()
+
+
+@pytest.mark.slow
+def test_studies_mesh_each_single_sweep_once(run, tmp_path):
+    """The fewer-sweep setting of the sweep-count study keeps the single-sweep meshes of the most sweeps'
+    setting (its first sweeps, the same codes): none made again, and each the file meshing its own codes writes."""
+    from mvdeepsdf.meshing.extract import MeshingConfig
+    from mvdeepsdf.meshing.job import MeshJobConfig, mesh_latents
+
+    config, out, _ = run
+    k2, k4 = (out / "studies" / "sweeps" / f"k{k}" for k in (2, 4))
+    single = lambda k: k / "reconstruct" / "deepsdf_best_single" / "meshes"  # noqa: E731
+    records = json.loads((single(k2) / "meshing.json").read_text())["meshes"]
+    assert len(records) == 4 and all(r["kept"] for r in records)  # 2 vehicles x 2 sweeps
+    assert not any(r["kept"] for r in json.loads((single(k4) / "meshing.json").read_text())["meshes"])
+    fresh = mesh_latents(k2 / "latents", out / "decoder", tmp_path / "fresh",
+                         MeshJobConfig(meshing=MeshingConfig(resolution=config.mesh_resolution), kinds=("sweep",), device="cpu"))
+    assert [r.file for r in fresh] == [r["file"] for r in records] and all(r.file for r in fresh)
+    for r in fresh:
+        assert (single(k2) / r.file).read_bytes() == (tmp_path / "fresh" / r.file).read_bytes(), r.file
+
+
+@pytest.mark.slow
 def test_until_stops_after_the_stage(run, tmp_path):
     config, out, _ = run
     copy = tmp_path / "run"
@@ -284,6 +329,22 @@ def test_presets_resolve_and_keep_to_their_docs():
         vehicles = int(re.search(r"(\d+) vehicles", comment).group(1))
         meshes = load_dataset_definition(PIPELINE_PRESETS[name].dataset).meshes
         assert meshes == f"procedural:{vehicles}", f"{name}: the comment says {vehicles} vehicles, the dataset has {meshes}"
+
+
+def test_cpu_ranks_and_workers_on_a_gpu(monkeypatch, tmp_path):
+    """The cpu preset's 2 training ranks and 2 torch workers are CPU settings: on a machine with one GPU
+    the run trains on that GPU alone and fits and meshes in this process."""
+    import mvdeepsdf.runtime.runs as runs
+    from pipelines.context import RunContext, open_workers, torch_workers, training_processes
+
+    cpu = RunContext(pipeline_preset("cpu", device="cpu"), tmp_path)
+    assert (training_processes(cpu), torch_workers(cpu)) == (2, 2)
+    monkeypatch.setattr(runs, "resolve_device", lambda device="auto": torch.device("cuda"))
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    gpu = RunContext(pipeline_preset("cpu"), tmp_path)
+    assert (training_processes(gpu), torch_workers(gpu), open_workers(gpu.config)) == (1, 1, None)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 4)
+    assert training_processes(gpu) == 2
 
 
 def test_pipeline_preset_overrides():

@@ -253,5 +253,4 @@ def test_fit_latents_executor_options_are_checked(no_ray, tmp_path):
     base = ["fit-latents", "--sweeps", str(tmp_path / "s"), "--decoder", str(tmp_path / "d"), "--out", str(tmp_path / "o")]
     r = runner.invoke(mv_app, base + ["--executor", "ray"])
     assert r.exit_code == 2 and "pip install 'mvdeepsdf-toolkit[ray]'" in r.output, r.output
-    r = runner.invoke(mv_app, base + ["--workers", "2"])
-    assert r.exit_code == 2 and "--workers needs --executor ray" in r.output, r.output
+    # (--workers 2 without --executor ray fits in two local processes: tests/test_fit_latents.py)

@@ -33,6 +33,7 @@ All geometry is in the canonical vehicle frame.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -54,7 +55,7 @@ from mvdeepsdf.data.latents import LatentTable, read_latents, write_latents
 from mvdeepsdf.decoder.checkpoint import load_decoder
 from mvdeepsdf.fitting import PROTOCOLS, FitJobConfig, run_fit_job
 from mvdeepsdf.meshing.extract import MESH_FORMATS, MeshingConfig
-from mvdeepsdf.meshing.job import MeshJobConfig, MeshRecord, mesh_latents
+from mvdeepsdf.meshing.job import MeshJobConfig, MeshRecord, mesh_latents, open_mesh_workers
 from mvdeepsdf.runtime.runs import resolve_device
 from mvdeepsdf.setnet.dataset import SweepSetDataset, VehicleSet, collate_sets
 from mvdeepsdf.setnet.train import load_mv_model
@@ -151,6 +152,10 @@ class ReconstructConfig:
     """``auto``, ``cpu`` or ``cuda[:i]``."""
     seed: int = 0
     """Seed of latent fitting and of nothing else (prediction and meshing are deterministic)."""
+    workers: int = 1
+    """Processes making the meshes of every method on the CPU, one torch thread each, spawned once for the
+    whole reconstruction (:func:`mvdeepsdf.meshing.job.open_mesh_workers`; the same meshes as this process
+    with one thread); 1: this process."""
 
     def __post_init__(self) -> None:
         for key in ("sweeps", "decoder", "out", "latents", "stacked_latents"):  # Paths, or URL strings
@@ -171,8 +176,8 @@ class ReconstructConfig:
             raise ReconstructError(f"file_format must be one of {MESH_FORMATS}, got {self.file_format!r}")
         if self.fit_protocol not in PROTOCOLS:
             raise ReconstructError(f"unknown fitting protocol {self.fit_protocol!r}; protocols: {', '.join(PROTOCOLS)}")
-        if self.resolution < 2 or self.batch < 1:
-            raise ReconstructError(f"resolution must be >= 2 and batch >= 1: {self.resolution}, {self.batch}")
+        if self.resolution < 2 or self.batch < 1 or self.workers < 1:
+            raise ReconstructError(f"resolution must be >= 2, batch and workers >= 1: {self.resolution}, {self.batch}, {self.workers}")
         if not self.models and not self.baselines:
             raise ReconstructError("nothing to reconstruct: give an MV-DeepSDF run (--model) or a baseline")
 
@@ -263,7 +268,7 @@ def _sets(config: ReconstructConfig, latents: Path | str, points: int, max_sweep
 
 
 def _mesh(config: ReconstructConfig, name: str, latents: Path | str, meshes: Path | str, instances: list[str], kind: str,
-          progress: Callable[[str, int, int], None] | None) -> tuple[MeshRecord, ...]:
+          progress: Callable[[str, int, int], None] | None, workers: Any = None) -> tuple[MeshRecord, ...]:
     if not instances:  # an empty filter would mean "every row"
         return ()
     job = MeshJobConfig(
@@ -271,18 +276,22 @@ def _mesh(config: ReconstructConfig, name: str, latents: Path | str, meshes: Pat
         instances=tuple(instances), kinds=(kind,), device=config.device,
     )
     cb = None if progress is None else (lambda done, total, _name: progress(name, done, total))
-    return tuple(mesh_latents(latents, config.decoder, meshes, job, progress=cb))
+    return tuple(mesh_latents(latents, config.decoder, meshes, job, progress=cb, executor=workers))
 
 
 def reconstruct(
     config: ReconstructConfig,
     progress: Callable[[str, int, int], None] | None = None,
+    executor: Any = None,
 ) -> ReconstructResult:
     """Reconstruct every selected vehicle with every method (see the module docstring).
 
     Args:
         config: the job.
         progress: called as ``progress(stage, done, total)``; stage is ``"fit"`` or a method name.
+        executor: an open executor of local worker processes to make the meshes (and fit missing
+            latents) in, e.g. one that several jobs share; None: ``config.workers`` processes of this
+            job's own (or this process).
 
     Returns:
         A :class:`ReconstructResult`; ``OUT/reconstruct.json`` holds the same.
@@ -315,7 +324,11 @@ def reconstruct(
     elif "deepsdf_stacked" in config.baselines:
         log.warning("no stacked latents given (fit-latents --stacked): the deepsdf_stacked baseline is skipped")
 
-    with hold_folder_lock(store, "mvdeepsdf reconstruct"):  # its fit and mesh jobs lock their sub-folders too
+    if (config.workers > 1 or executor is not None) and device.type != "cpu":
+        raise ReconstructError(f"worker processes mesh on the CPU, not on {device}: use workers=1 with device {device}")
+    with hold_folder_lock(store, "mvdeepsdf reconstruct"), contextlib.ExitStack() as stack:  # its jobs lock their sub-folders too
+        pool = None if executor is not None else open_mesh_workers(config.workers)
+        workers = executor if pool is None else stack.enter_context(pool)  # one set of processes for every method
         result = ReconstructResult(out=out, decoder_id=decoder_id)
         store.make()
         store.remove(RECONSTRUCT_FILE)  # written again last
@@ -327,7 +340,7 @@ def reconstruct(
                 protocol=PROTOCOLS[config.fit_protocol], batch=config.batch, device=config.device, seed=config.seed,
             )
             cb = None if progress is None else (lambda done, total: progress("fit", done, total))
-            summary = run_fit_job(fit, on_progress=cb)
+            summary = run_fit_job(fit, on_progress=cb, executor=workers)
             result.fitted_latents = summary.fitted
         table = _read(sweep_latents, "sweep", decoder_id, dim)
 
@@ -372,7 +385,7 @@ def reconstruct(
                 sources=[{"instance_id": it.instance_id, "source": "mvdeepsdf", "sweeps": int(len(it.points))} for it in ordered],
                 created_by=f"mvdeepsdf {__version__} reconstruct",
             )
-            records = _mesh(config, spec.name, lat_dir, meshes, [it.instance_id for it in ordered], "predicted", progress)
+            records = _mesh(config, spec.name, lat_dir, meshes, [it.instance_id for it in ordered], "predicted", progress, workers)
             result.methods.append(MethodOutput(spec.name, False, meshes, lat_dir, records))
 
         if "mean_latent" in config.baselines:
@@ -384,14 +397,14 @@ def reconstruct(
                 sources=[{"instance_id": it.instance_id, "source": "mean_latent", "sweeps": int(len(it.latents))} for it in base],
                 created_by=f"mvdeepsdf {__version__} reconstruct",
             )
-            records = _mesh(config, "mean_latent", lat_dir, meshes, instances, "predicted", progress)
+            records = _mesh(config, "mean_latent", lat_dir, meshes, instances, "predicted", progress, workers)
             result.methods.append(MethodOutput("mean_latent", False, meshes, lat_dir, records))
 
         if "deepsdf_best_single" in config.baselines:
             have = set(table.instance_ids)
             chosen = [i for i in instances if i in have]
             meshes = store.member("deepsdf_best_single/meshes")
-            records = _mesh(config, "deepsdf_best_single", sweep_latents, meshes, chosen, "sweep", progress)
+            records = _mesh(config, "deepsdf_best_single", sweep_latents, meshes, chosen, "sweep", progress, workers)
             result.methods.append(MethodOutput("deepsdf_best_single", True, meshes, sweep_latents, records))
 
         if stacked is not None:
@@ -402,7 +415,7 @@ def reconstruct(
                 log.warning("%s: no stacked latent for %d of %d vehicles", config.stacked_latents, lacking, len(instances))
             if chosen:
                 meshes = store.member("deepsdf_stacked/meshes")
-                records = _mesh(config, "deepsdf_stacked", config.stacked_latents, meshes, chosen, "stacked", progress)
+                records = _mesh(config, "deepsdf_stacked", config.stacked_latents, meshes, chosen, "stacked", progress, workers)
                 result.methods.append(MethodOutput("deepsdf_stacked", False, meshes, config.stacked_latents, records))
 
         result.seconds = time.perf_counter() - t0

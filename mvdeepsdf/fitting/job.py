@@ -20,11 +20,15 @@ output folder's writer lock (:mod:`data_manifests.lock`) while it runs. Every ch
 points) runs before anything is written. An empty sweep is recorded in the manifest's
 ``failures`` and skipped.
 
-Executors (:mod:`data_manifests.executor`): ``local`` fits in this process; ``ray`` sends every
-batch (the same batches as ``local``) to a Ray task (:mod:`mvdeepsdf.fitting.tasks`), which builds
-its samples and fits on one CPU thread, while this process writes the shards in order, so the
-output is the local output (the same bits with ``--threads 1`` locally). A batch whose task fails
-on every attempt is recorded in ``failures`` (one record per latent) and the others are written.
+Executors (:mod:`data_manifests.executor`): ``local`` fits in this process (one worker, the
+default); ``local`` with ``workers`` > 1 sends every batch (the same batches) to that many spawned
+processes on the CPU, and ``ray`` to Ray tasks (:mod:`mvdeepsdf.fitting.tasks`): each task builds its
+samples and fits on one CPU thread, while this process writes the shards in order, so the output is
+the in-process output (the same bits with ``--threads 1`` in this process). Worker processes keep
+a busy 2-core machine's cores working where two torch threads in one process stall on each other
+(latents are independent: no step waits for another batch); the job then holds every sweep of the
+job in memory at once (the local pool takes its tasks up front). A batch whose task fails on every
+attempt is recorded in ``failures`` (one record per latent) and the others are written.
 The sweep folder, the decoder run folder, the starting latents and the output may be ``s3://``
 prefixes (:mod:`data_manifests.storage`); Ray tasks get the decoder's weights from this process
 (:class:`~mvdeepsdf.fitting.tasks.FitContext`), so they never read the run folder themselves.
@@ -39,6 +43,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -104,7 +109,8 @@ class FitJobConfig:
     overwrite: bool = False
     """Delete the output folder first."""
     executor: ExecutorConfig = ExecutorConfig()
-    """Where batches are fitted: ``local`` (this process, ``device``) or ``ray`` (CPU tasks)."""
+    """Where batches are fitted: ``local`` (this process, ``device``; with ``workers`` > 1 that many spawned
+    processes on the CPU, one torch thread each) or ``ray`` (CPU tasks)."""
 
     def __post_init__(self) -> None:
         if self.batch < 1:
@@ -113,8 +119,6 @@ class FitJobConfig:
             raise ValueError(f"max_rows must be >= 1, got {self.max_rows}")
         if isinstance(self.splits, str):
             raise ValueError(f"splits must be a tuple of split names, not the string {self.splits!r}")
-        if self.executor.kind == "local" and self.executor.workers > 1:
-            raise ValueError("the local executor fits in this process: --workers needs --executor ray (use --threads for more torch threads)")
 
 
 @dataclass
@@ -236,10 +240,12 @@ def _jobs(vehicle: Vehicle, config: FitJobConfig) -> tuple[list[_Job], list[dict
     return jobs, failures
 
 
-def run_fit_job(config: FitJobConfig, on_progress: Callable[[int, int], None] | None = None) -> FitSummary:
+def run_fit_job(config: FitJobConfig, on_progress: Callable[[int, int], None] | None = None, executor: Any = None) -> FitSummary:
     """Fit latents for a sweep folder (see the module docstring); resumes an interrupted run.
 
-    ``on_progress(done, total)`` is called after every latent. Returns a :class:`FitSummary`.
+    ``on_progress(done, total)`` is called after every latent. ``executor``: an open executor to fit the
+    batches in instead of ``config.executor``'s own (e.g. local worker processes that several jobs share,
+    so they are spawned once; its tasks fit on the CPU). Returns a :class:`FitSummary`.
 
     Raises:
         RunError: no usable decoder in ``config.decoder``.
@@ -284,12 +290,15 @@ def run_fit_job(config: FitJobConfig, on_progress: Callable[[int, int], None] | 
     }
     if config.splits:  # only when set, so the hashes of jobs over every vehicle are those of before
         job_config["splits"] = sorted(set(config.splits))
-    remote = config.executor.kind != "local"
+    run_on = config.executor if executor is None else executor.config
+    remote = executor is not None or run_on.kind != "local" or run_on.workers > 1  # batches fitted as tasks elsewhere
+    if remote and run_on.kind == "local" and device.type != "cpu":
+        raise ValueError(f"local worker processes fit on the CPU, not on {device}: use one worker (workers=1) with --device {device}")
     with job_folder(config.out, kind, job_config, owner="mvdeepsdf fit-latents",
                     created_by=f"mvdeepsdf {__version__}", overwrite=config.overwrite, error=FitJobError,
                     side_files=False, retry_failures=True, list_strays=False,
                     redo="fitting the latents of shard {shard} and the {after} after it again") as folder:
-        summary = FitSummary(out_dir=folder.location, device=f"{config.executor.kind} (cpu)" if remote else str(device))
+        summary = FitSummary(out_dir=folder.location, device=_executor_label(run_on) if remote else str(device))
         summary.init = train.source if train is not None else ("normal" if protocol.init == "normal" else "zeros")
         if folder.already_complete:
             summary.already_complete = True
@@ -367,7 +376,7 @@ def run_fit_job(config: FitJobConfig, on_progress: Callable[[int, int], None] | 
                 writer.write(rows)
 
         with contextlib.ExitStack() as stack:
-            pool = stack.enter_context(open_executor(config.executor)) if remote else None
+            pool = None if not remote else executor if executor is not None else stack.enter_context(open_executor(config.executor))
             folder.write()
             writer = stack.enter_context(ShardWriter(folder.store, kind, start_index=len(kept),
                                                      max_rows=config.max_rows, on_close=folder.commit))
@@ -379,7 +388,7 @@ def run_fit_job(config: FitJobConfig, on_progress: Callable[[int, int], None] | 
                     summary.fit_seconds += time.perf_counter() - t
                     settle(jobs, fits)
                     flush_vehicles(writer)
-            else:  # Ray tasks, the same batches; progress after every batch
+            else:  # worker processes or Ray tasks, the same batches; progress after every batch
                 t = time.perf_counter()
                 context = FitContext.of(decoder, decoder_id, protocol, config.samples, train_latents)
                 for outcome in pool.imap(_fit_task, batches(), shared=context):
@@ -411,6 +420,11 @@ def run_fit_job(config: FitJobConfig, on_progress: Callable[[int, int], None] | 
         summary.mean_final_loss = float(np.mean(fitted_losses)) if fitted_losses else 0.0
         summary.seconds = time.perf_counter() - t0
         return summary
+
+
+def _executor_label(executor: ExecutorConfig) -> str:
+    """``ray (cpu)``, or ``local, N processes (cpu)``: where the tasks of a job ran (:attr:`FitSummary.device`)."""
+    return "ray (cpu)" if executor.kind == "ray" else f"local, {executor.workers} processes (cpu)"
 
 
 def _fit_task(context: FitContext, jobs: list[_Job]) -> list[LatentFit]:

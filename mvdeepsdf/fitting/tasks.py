@@ -28,7 +28,7 @@ from mvdeepsdf.fitting.samples import SampleConfig, make_fit_samples
 __all__ = ["LatentProblem", "FitContext", "fit_problems", "fit_batch_task"]
 
 TASK_THREADS = 1
-"""torch threads of one fit task under Ray (each task holds one CPU)."""
+"""torch threads of one fit task (a Ray task holds one CPU; a local worker process is one of ``workers``)."""
 
 _DECODERS: dict[str, DeepSDFDecoder] = {}
 """The decoder a worker process rebuilt last, by decoder id (a worker runs many tasks)."""
@@ -104,9 +104,14 @@ def fit_problems(
 
 
 def fit_batch_task(context: FitContext, problems: Sequence[LatentProblem]) -> list[LatentFit]:
-    """An executor task: fit one batch on the CPU with :data:`TASK_THREADS` torch threads."""
+    """An executor task: fit one batch on the CPU with :data:`TASK_THREADS` torch threads (the process's
+    own setting is put back afterwards: a local executor runs a job of one batch in the calling process)."""
+    before = torch.get_num_threads()
     torch.set_num_threads(TASK_THREADS)
-    return fit_problems(
-        context.decoder(), problems, context.samples, context.protocol,
-        train_latents=context.train_latents, device="cpu",
-    )
+    try:
+        return fit_problems(
+            context.decoder(), problems, context.samples, context.protocol,
+            train_latents=context.train_latents, device="cpu",
+        )
+    finally:
+        torch.set_num_threads(before)

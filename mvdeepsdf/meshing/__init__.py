@@ -14,7 +14,7 @@ from .extract import (
 )
 from .job import (
     MeshJobError, MeshJobConfig, LatentRow, MeshRecord, REPORT_NAME, PARTIAL_NAME, read_latent_rows,
-    mesh_file_name, mesh_latents,
+    mesh_file_name, mesh_latents, seed_meshes,
 )
 from . import extract, job
 

@@ -24,6 +24,9 @@ and meshes the others (a damaged or missing mesh of a complete folder is made ag
 a file this job re-makes is dropped before the file is touched, so a record never describes a file
 that another job has since rewritten.
 The job holds the output folder's writer lock (:mod:`data_manifests.lock`) while it runs.
+:func:`seed_meshes` copies meshes and their records from one finished job's folder into another, as
+an earlier job's records there: a job into that folder keeps those whose inputs it shares (the
+studies mesh the per-sweep codes of their 3- and 6-sweep settings once, in the 9-sweep setting).
 
 Why this is not a sharded job on :func:`data_manifests.jobs.run_instance_job`: its outputs are
 mesh files named by their rows, which other tools open one by one, not shards listed in a manifest;
@@ -36,6 +39,7 @@ record, the final report).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -60,7 +64,7 @@ from mvdeepsdf.runtime.runs import resolve_device
 
 __all__ = [
     "MeshJobError", "MeshJobConfig", "LatentRow", "MeshRecord", "REPORT_NAME", "PARTIAL_NAME",
-    "read_latent_rows", "mesh_file_name", "mesh_latents",
+    "read_latent_rows", "mesh_file_name", "mesh_latents", "open_mesh_workers", "seed_meshes",
 ]
 
 log = logging.getLogger(__name__)
@@ -95,8 +99,13 @@ class MeshJobConfig:
     """``auto``, ``cpu`` or ``cuda[:i]``."""
     decoder_chunk: int = 65536
     """Points per decoder call."""
+    workers: int = 1
+    """Processes making the meshes on the CPU, one torch thread each (the same meshes as this process with
+    one thread); 1: this process. Not part of any mesh's ``input_hash``."""
 
     def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.file_format not in MESH_FORMATS:
             raise ValueError(f"file_format must be one of {MESH_FORMATS}, got {self.file_format!r}")
         bad = sorted(set(self.kinds) - set(LATENT_KINDS))
@@ -231,10 +240,66 @@ def _input_hash(row: LatentRow, decoder_id: str, config: MeshJobConfig) -> str:
     })
 
 
+def _made_elsewhere(stack: contextlib.ExitStack, executor: Any, config: MeshJobConfig, decoder: Any, decoder_id: str,
+                    rows: list[LatentRow]):
+    """The meshes of ``rows``, in order, as executor outcomes from worker processes; None: make them here."""
+    if executor is None and config.workers > 1 and len(rows) > 1:
+        executor = stack.enter_context(open_mesh_workers(config.workers))
+    if executor is None:
+        return None
+    state = {k: v.detach().cpu().numpy().copy() for k, v in decoder.state_dict().items()}
+    context = _MeshContext(decoder.config.to_dict(), state, decoder_id, config.meshing, config.dense, config.decoder_chunk)
+    return iter(executor.imap(_mesh_task, [np.asarray(r.latent, dtype=np.float32) for r in rows], shared=context))
+
+
 def _earlier_records(records: FileRecords) -> list[MeshRecord]:
     """The records of an earlier job in the folder: ``meshing.json``, else ``meshing.partial.json``."""
     names = {f.name for f in dataclasses.fields(MeshRecord)}
     return records.earlier(lambda r: MeshRecord(**{k: v for k, v in r.items() if k in names}))
+
+
+@dataclass(frozen=True)
+class _MeshContext:
+    """What every meshing task in a worker process needs besides its latent (sent with each task)."""
+
+    decoder_config: dict
+    decoder_state: dict[str, np.ndarray]
+    decoder_id: str
+    meshing: MeshingConfig
+    dense: bool
+    decoder_chunk: int
+
+
+_WORKER_DECODER: dict[str, Any] = {}
+"""The decoder a worker process rebuilt last, by decoder id (a worker makes many meshes)."""
+
+
+def _mesh_task(context: _MeshContext, latent: np.ndarray):
+    """Executor task: one mesh, on the CPU with one torch thread (the process's setting put back after)."""
+    import torch
+
+    from mvdeepsdf.decoder.network import DecoderConfig, DeepSDFDecoder
+
+    if context.decoder_id not in _WORKER_DECODER:
+        _WORKER_DECODER.clear()
+        decoder = DeepSDFDecoder(DecoderConfig.from_dict(context.decoder_config))
+        decoder.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in context.decoder_state.items()})
+        _WORKER_DECODER[context.decoder_id] = decoder.eval()
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        extract = extract_mesh_dense if context.dense else extract_mesh
+        return extract(decoder_sdf(_WORKER_DECODER[context.decoder_id], latent, chunk_size=context.decoder_chunk), context.meshing)
+    finally:
+        torch.set_num_threads(before)
+
+
+def open_mesh_workers(workers: int):
+    """An executor of ``workers`` spawned processes that several :func:`mesh_latents` jobs can share
+    (``executor=``; a context manager), or None for ``workers`` <= 1 (this process)."""
+    from data_manifests.executor import ExecutorConfig, open_executor
+
+    return open_executor(ExecutorConfig(workers=workers)) if workers > 1 else None
 
 
 def mesh_latents(
@@ -243,6 +308,7 @@ def mesh_latents(
     out_dir: Location,
     config: MeshJobConfig | None = None,
     progress: Callable[[int, int, str], None] | None = None,
+    executor: Any = None,
 ) -> list[MeshRecord]:
     """Mesh every selected row of ``latents`` with the decoder of ``decoder_run`` into ``out_dir``;
     keeps the complete meshes of an earlier job with the same inputs (module docstring).
@@ -253,6 +319,9 @@ def mesh_latents(
         out_dir: where the meshes and ``meshing.json`` go (created): a folder or an ``s3://`` prefix.
         config: the job; defaults to :class:`MeshJobConfig`'s.
         progress: called as ``progress(done, total, file_name)`` after each row.
+        executor: an open executor of worker processes (:func:`open_mesh_workers`) to make the meshes in,
+            shared with other jobs; None: ``config.workers`` processes of this job's own (or this process).
+            Either way this process writes every file and record, in row order.
 
     Returns:
         One :class:`MeshRecord` per meshed row, in input order (``kept`` for those kept).
@@ -274,6 +343,8 @@ def mesh_latents(
         raise MeshJobError(f"{latents}: no latent rows to mesh (after the instance / kind filters)")
 
     device = resolve_device(config.device)
+    if (executor is not None or config.workers > 1) and device.type != "cpu":
+        raise MeshJobError(f"worker processes mesh on the CPU, not on {device}: use one worker (workers=1) with device {device}")
     decoder, decoder_id = load_decoder(decoder_run, device=device)
     dim = decoder.config.latent_size
     sizes = sorted({len(r.latent) for r in rows})
@@ -328,11 +399,21 @@ def mesh_latents(
         extract = extract_mesh_dense if config.dense else extract_mesh
         records: list[MeshRecord] = []
         t0 = time.perf_counter()
-        for n_done, (name, r, h) in enumerate(zip(names, rows, hashes), start=1):
-            if h in keep:
-                records.append(keep[h])
-            else:
-                result = extract(decoder_sdf(decoder, r.latent, chunk_size=config.decoder_chunk), config.meshing)
+        with contextlib.ExitStack() as stack:
+            made = _made_elsewhere(stack, executor, config, decoder, decoder_id, [r for r, h in zip(rows, hashes) if h not in keep])
+            for n_done, (name, r, h) in enumerate(zip(names, rows, hashes), start=1):
+                if h in keep:
+                    records.append(keep[h])
+                    if progress is not None:
+                        progress(n_done, len(rows), name)
+                    continue
+                if made is None:
+                    result = extract(decoder_sdf(decoder, r.latent, chunk_size=config.decoder_chunk), config.meshing)
+                else:
+                    outcome = next(made)
+                    if not outcome.ok:
+                        raise RuntimeError(f"meshing {name} in a worker process failed: {outcome.failure.traceback or outcome.failure.reason}")
+                    result = outcome.value
                 if result.is_empty:
                     log.warning("%s: %s", name, result.message)
                 else:
@@ -359,8 +440,8 @@ def mesh_latents(
                 if unsaved >= save_every:
                     save_partial()
                     unsaved = 0
-            if progress is not None:
-                progress(n_done, len(rows), name)
+                if progress is not None:
+                    progress(n_done, len(rows), name)
 
         report = {
             "created_by": "mvdeepsdf mesh",
@@ -375,3 +456,46 @@ def mesh_latents(
         records_io.finish(report)
         log.info("meshed %d rows into %s (%d without a surface)", len(records), out, sum(rec.file is None for rec in records))
         return records
+
+
+def seed_meshes(src: Location, dst: Location, select: Callable[[MeshRecord], bool]) -> int:
+    """Copy the meshes of the finished meshing job in ``src`` that ``select`` picks into ``dst``, with their
+    records, as the records of an earlier job there (``meshing.partial.json``).
+
+    A :func:`mesh_latents` job into ``dst`` then keeps every copied mesh whose ``input_hash`` it shares (the
+    same decoder, meshing settings, file format, row key and latent bits) instead of meshing it again, and
+    meshes the other rows: the folder ends with the mesh files a job meshing every row writes, byte for
+    byte; its ``meshing.json`` differs only in the ``kept`` flags and the timings. Records of an earlier job
+    in ``dst`` stay valid unless their file is overwritten here.
+
+    Returns:
+        The number of records copied (a row without a surface has a record and no file).
+
+    Raises:
+        MeshJobError: ``src`` holds no finished meshing job, or a mesh file there no longer has the bytes
+            its record holds.
+    """
+    source = open_storage(src)
+    if not source.is_file(REPORT_NAME):
+        raise MeshJobError(f"{source.member(REPORT_NAME)}: no finished meshing job to copy meshes from")
+    chosen = [r for r in _earlier_records(FileRecords(source, report=REPORT_NAME, partial=PARTIAL_NAME, key="meshes",
+                                                      verb="meshing")) if select(r)]
+    store = open_storage(dst)
+    with hold_folder_lock(store, "mvdeepsdf mesh"):
+        store.make()
+        records_io = FileRecords(store, report=REPORT_NAME, partial=PARTIAL_NAME, key="meshes", verb="meshing")
+        written = {r.file for r in chosen if r.file is not None}
+        earlier = [r for r in _earlier_records(records_io) if r.file is None or r.file not in written]
+        copied = {r.input_hash: dataclasses.replace(r, kept=False) for r in chosen}
+        records_io.save_partial("mvdeepsdf mesh (seeded)", [dataclasses.asdict(r) for r in earlier if r.input_hash not in copied]
+                                + [dataclasses.asdict(r) for r in copied.values()])
+        store.remove(REPORT_NAME)  # the records are the partial ones now (what a job reads after the report)
+        for rec in chosen:
+            if rec.file is None:
+                continue
+            data = source.read_bytes(rec.file)
+            if rec.sha256 and hashlib.sha256(data).hexdigest() != rec.sha256:
+                raise MeshJobError(f"{source.member(rec.file)}: its bytes differ from its record in {source.member(REPORT_NAME)}")
+            store.write_atomic(rec.file, data)
+    log.info("copied %d meshes from %s into %s", len(written), source.location, store.location)
+    return len(chosen)
