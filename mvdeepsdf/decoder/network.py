@@ -105,3 +105,25 @@ class DeepSDFDecoder(nn.Module):
                 h = torch.cat([h, inp], dim=-1)
             h = self.dropout(torch.relu(layer(h)))
         return torch.tanh(self.out(h)).squeeze(-1)
+
+
+def decoder_arrays(decoder: DeepSDFDecoder) -> dict:
+    """A decoder's ``state_dict`` as numpy arrays (what worker processes receive to rebuild it)."""
+    return {k: v.detach().cpu().numpy().copy() for k, v in decoder.state_dict().items()}
+
+
+_PROCESS_DECODERS: dict[str, DeepSDFDecoder] = {}
+"""The decoder this process rebuilt last, by id (a worker process serves many tasks of one decoder)."""
+
+
+def process_decoder(decoder_id: str, config: dict, state: dict) -> DeepSDFDecoder:
+    """The decoder ``decoder_id`` (from :meth:`DecoderConfig.to_dict` ``config`` and :func:`decoder_arrays`
+    ``state``) on the CPU in eval mode, rebuilt once per process."""
+    import numpy as np
+
+    if decoder_id not in _PROCESS_DECODERS:
+        _PROCESS_DECODERS.clear()
+        decoder = DeepSDFDecoder(DecoderConfig.from_dict(config))
+        decoder.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in state.items()})
+        _PROCESS_DECODERS[decoder_id] = decoder.eval()
+    return _PROCESS_DECODERS[decoder_id]

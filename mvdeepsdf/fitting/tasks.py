@@ -30,8 +30,6 @@ __all__ = ["LatentProblem", "FitContext", "fit_problems", "fit_batch_task"]
 TASK_THREADS = 1
 """torch threads of one fit task (a Ray task holds one CPU; a local worker process is one of ``workers``)."""
 
-_DECODERS: dict[str, DeepSDFDecoder] = {}
-"""The decoder a worker process rebuilt last, by decoder id (a worker runs many tasks)."""
 
 
 @dataclass(frozen=True)
@@ -72,17 +70,15 @@ class FitContext:
     @classmethod
     def of(cls, decoder: DeepSDFDecoder, decoder_id: str, protocol: FitProtocol, samples: SampleConfig,
            train_latents: np.ndarray | None) -> FitContext:
-        state = {k: v.detach().cpu().numpy().copy() for k, v in decoder.state_dict().items()}
-        return cls(decoder.config.to_dict(), state, decoder_id, protocol, samples, train_latents)
+        from mvdeepsdf.decoder.network import decoder_arrays
+
+        return cls(decoder.config.to_dict(), decoder_arrays(decoder), decoder_id, protocol, samples, train_latents)
 
     def decoder(self) -> DeepSDFDecoder:
         """The decoder on the CPU in eval mode, rebuilt once per process."""
-        if self.decoder_id not in _DECODERS:
-            _DECODERS.clear()
-            decoder = DeepSDFDecoder(DecoderConfig.from_dict(self.decoder_config))
-            decoder.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in self.decoder_state.items()})
-            _DECODERS[self.decoder_id] = decoder.eval()
-        return _DECODERS[self.decoder_id]
+        from mvdeepsdf.decoder.network import process_decoder
+
+        return process_decoder(self.decoder_id, self.decoder_config, self.decoder_state)
 
 
 def fit_problems(

@@ -247,8 +247,9 @@ def _made_elsewhere(stack: contextlib.ExitStack, executor: Any, config: MeshJobC
         executor = stack.enter_context(open_mesh_workers(config.workers))
     if executor is None:
         return None
-    state = {k: v.detach().cpu().numpy().copy() for k, v in decoder.state_dict().items()}
-    context = _MeshContext(decoder.config.to_dict(), state, decoder_id, config.meshing, config.dense, config.decoder_chunk)
+    from mvdeepsdf.decoder.network import decoder_arrays
+
+    context = _MeshContext(decoder.config.to_dict(), decoder_arrays(decoder), decoder_id, config.meshing, config.dense, config.decoder_chunk)
     return iter(executor.imap(_mesh_task, [np.asarray(r.latent, dtype=np.float32) for r in rows], shared=context))
 
 
@@ -270,26 +271,20 @@ class _MeshContext:
     decoder_chunk: int
 
 
-_WORKER_DECODER: dict[str, Any] = {}
-"""The decoder a worker process rebuilt last, by decoder id (a worker makes many meshes)."""
 
 
 def _mesh_task(context: _MeshContext, latent: np.ndarray):
     """Executor task: one mesh, on the CPU with one torch thread (the process's setting put back after)."""
     import torch
 
-    from mvdeepsdf.decoder.network import DecoderConfig, DeepSDFDecoder
+    from mvdeepsdf.decoder.network import process_decoder
 
-    if context.decoder_id not in _WORKER_DECODER:
-        _WORKER_DECODER.clear()
-        decoder = DeepSDFDecoder(DecoderConfig.from_dict(context.decoder_config))
-        decoder.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in context.decoder_state.items()})
-        _WORKER_DECODER[context.decoder_id] = decoder.eval()
+    decoder = process_decoder(context.decoder_id, context.decoder_config, context.decoder_state)
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         extract = extract_mesh_dense if context.dense else extract_mesh
-        return extract(decoder_sdf(_WORKER_DECODER[context.decoder_id], latent, chunk_size=context.decoder_chunk), context.meshing)
+        return extract(decoder_sdf(decoder, latent, chunk_size=context.decoder_chunk), context.meshing)
     finally:
         torch.set_num_threads(before)
 
