@@ -39,6 +39,7 @@ def commands(dataset: str) -> list[tuple[str, list[str]]]:
     return [
         ("python -c pass", ["-c", "pass"]),
         ("pcgen --help", ["-m", "pcgen.cli", "--help"]),
+        ("pcgen render --help", ["-m", "pcgen.cli", "render", "--help"]),
         ("pcgen lidars", ["-m", "pcgen.cli", "lidars"]),
         ("pcgen validate DIR", ["-m", "pcgen.cli", "validate", dataset]),
         ("mvdeepsdf --help", ["-m", "mvdeepsdf.cli", "--help"]),

@@ -2,35 +2,38 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-from rich.table import Table
 
-import pcgen.compare
-import pcgen.extract.job
-import pcgen.fit_sensor
-import pcgen.job
-import pcgen.meshes.sources
-import pcgen.occlusion
-import pcgen.sdf.job
 from data_manifests.config_defaults import config_default
 from data_manifests.executor import ExecutorConfig
 from data_manifests.exit_codes import check_output_file, check_output_folder, cli_group, exit_job
-from pcgen.extract.config import TRACK_FORMATS, ExtractConfig
+from pcgen.compare_config import CompareConfig
+from pcgen.extract.config import DEFAULT_SPLIT, TRACK_FORMATS, ExtractConfig
+from pcgen.fit_sensor_config import FitSensorConfig
+from pcgen.job_defaults import EXTRACT_JOB, RENDER_JOB, SDF_JOB
+from pcgen.mesh_units import DEFAULT_UNITS, REAL_LENGTH_M
+from pcgen.occlusion_config import OcclusionConfig
 from pcgen.poses import PoseConfig
-from pcgen.raycast import RENDER_BACKENDS
-from pcgen.render import RenderConfig
-from pcgen.sdf.samples import SdfConfig
+from pcgen.raycast.backends import RENDER_BACKENDS
+from pcgen.render_config import RenderConfig
+from pcgen.sdf.config import SdfConfig
 
-# Option defaults come from the configs and job functions they fill (config_default), so each is
-# stated once; tests/test_cli_defaults.py checks every option against its field. The commands still
-# import the job functions when they run (they are looked up then, e.g. replaced in tests).
+if TYPE_CHECKING:
+    from rich.console import Console
+
+# Option defaults come from the configs and job defaults they fill (config_default), so each is
+# stated once; tests/test_cli_defaults.py checks every option against its field. Those configs live
+# in modules without numpy or pyarrow (pcgen/*_config.py, pcgen/job_defaults.py, pcgen/mesh_units.py,
+# pcgen/extract/config.py, pcgen/sdf/config.py, pcgen/raycast/backends.py), re-exported where they are
+# used, so `pcgen --help` and every command's --help load neither (tests/test_lazy_imports.py). The
+# commands import the job functions and rich's tables and progress bars when they run (looked up
+# then, e.g. replaced in tests).
 
 # Exit codes: the rule of data_manifests.exit_codes (0 all done, 1 some items failed and recorded,
 # 2 nothing done / usage error); cli_group() turns usage errors and OS errors into one line, exit 2.
@@ -39,7 +42,14 @@ app = typer.Typer(help="PCGen-style virtual LiDAR over normalised vehicle meshes
                   cls=cli_group("pcgen"))
 meshes_app = typer.Typer(help="Mesh sources: list, export and match to real boxes.", no_args_is_help=True)
 app.add_typer(meshes_app, name="meshes")
-console = Console(stderr=True)
+
+
+@functools.cache
+def _console() -> Console:
+    """The console of the progress bars and reports, on stderr (rich loads with the first report)."""
+    from rich.console import Console
+
+    return Console(stderr=True)
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -87,7 +97,9 @@ def _executor(kind: str, workers: int, ray_address: Optional[str]):
 def _print_summary(command: str, out: str, summary, rows: list[tuple[str, object]], verb: str = "failed") -> None:
     """The end-of-job report of a per-instance job: already-complete note, key/value table, first failures."""
     from rich.markup import escape
+    from rich.table import Table
 
+    console = _console()
     if summary.already_complete:
         console.print(f"{out}: already complete (same config); nothing to do")
     table = Table(title=f"pcgen {command} -> {out}", show_header=False)
@@ -103,11 +115,13 @@ def _print_summary(command: str, out: str, summary, rows: list[tuple[str, object
 def _run_with_progress(label: str, total: int, run):
     """Run a per-instance job ``run(on_progress)`` under a progress bar; a JobError (or an executor or
     storage error, or a ValueError: a bad value, a locked output folder) exits 2 with its message."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
     from data_manifests import ExecutorError, StorageError
     from pcgen.job import JobError
 
     columns = [TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[iid]}"), TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, console=console, transient=False) as progress:
+    with Progress(*columns, console=_console(), transient=False) as progress:
         task = progress.add_task(label, total=total, iid="")
         try:
             return run(lambda done, _total, iid: progress.update(task, completed=done, iid=iid))
@@ -144,8 +158,10 @@ VerboseOpt = Annotated[bool, typer.Option("--verbose", "-v")]
 WORKERS = config_default(ExecutorConfig, "workers")
 EXECUTOR = config_default(ExecutorConfig, "kind")
 RAY_ADDRESS = config_default(ExecutorConfig, "ray_address")
-REAL_LENGTH = config_default(pcgen.meshes.sources.resolve_meshes, "real_length_m")
-UNITS = config_default(pcgen.meshes.sources.resolve_meshes, "units")
+REAL_LENGTH = REAL_LENGTH_M
+"""Default ``--real-length`` (of resolve_meshes, from pcgen.mesh_units)."""
+UNITS = DEFAULT_UNITS
+"""Default ``--units`` (of resolve_meshes, from pcgen.mesh_units)."""
 MESHES = "procedural:24"
 """Default ``--meshes`` of ``render`` and ``sdf``."""
 ShardInstancesOpt = Annotated[Optional[int], typer.Option("--shard-instances", min=1, help="Each task processes this many consecutive instances and writes their shard itself (workers must reach --out); default: tasks return rows and this process writes the shards.")]
@@ -155,7 +171,7 @@ UpOpt = Annotated[Optional[str], typer.Option(help="Source axis pointing up; Sha
 RealLengthOpt = Annotated[float, typer.Option(help="Real vehicle length in metres for metres-per-unit (procedural meshes use their own).")]
 UnitsOpt = Annotated[Optional[str], typer.Option(help="The mesh files are at real size in this unit (m, metres, cm, mm): metres-per-unit from each mesh's own extent, --real-length ignored.")]
 OcclusionOpt = Annotated[str, typer.Option(help="Pose replay: auto (remove the returns hidden by the real occluders pcgen extract wrote beside the poses, when there are any) or off.")]
-OCCLUSION = config_default(pcgen.occlusion.OcclusionConfig, "mode")
+OCCLUSION = config_default(OcclusionConfig, "mode")
 REPLAY_UNUSED = {
     "sweeps": "pose replay renders one sweep per row of the --poses folder",
     "range_min": "pose replay puts the sensor at each row's sensor_origin",
@@ -209,9 +225,9 @@ def render(
     up: UpOpt = None,
     real_length: RealLengthOpt = REAL_LENGTH,
     units: UnitsOpt = UNITS,
-    max_rows: Annotated[int, typer.Option(min=1, help="Roll over to a new shard after this many sweeps.")] = config_default(pcgen.job.render_dataset, "max_rows"),
-    shard_instances: ShardInstancesOpt = config_default(pcgen.job.render_dataset, "shard_instances"),
-    overwrite: OverwriteOpt = config_default(pcgen.job.render_dataset, "overwrite"),
+    max_rows: Annotated[int, typer.Option(min=1, help="Roll over to a new shard after this many sweeps.")] = config_default(RENDER_JOB, "max_rows"),
+    shard_instances: ShardInstancesOpt = config_default(RENDER_JOB, "shard_instances"),
+    overwrite: OverwriteOpt = config_default(RENDER_JOB, "overwrite"),
     verbose: VerboseOpt = False,
 ) -> None:
     """Render LiDAR sweeps of vehicles into Parquet shards (resumes an interrupted run). With --poses DIR:
@@ -310,9 +326,9 @@ def sdf(
     up: UpOpt = None,
     real_length: RealLengthOpt = REAL_LENGTH,
     units: UnitsOpt = UNITS,
-    max_rows: Annotated[int, typer.Option(min=1, help="Roll over to a new shard after this many meshes.")] = config_default(pcgen.sdf.job.sdf_dataset, "max_rows"),
-    shard_instances: ShardInstancesOpt = config_default(pcgen.sdf.job.sdf_dataset, "shard_instances"),
-    overwrite: OverwriteOpt = config_default(pcgen.sdf.job.sdf_dataset, "overwrite"),
+    max_rows: Annotated[int, typer.Option(min=1, help="Roll over to a new shard after this many meshes.")] = config_default(SDF_JOB, "max_rows"),
+    shard_instances: ShardInstancesOpt = config_default(SDF_JOB, "shard_instances"),
+    overwrite: OverwriteOpt = config_default(SDF_JOB, "overwrite"),
     verbose: VerboseOpt = False,
 ) -> None:
     """Write DeepSDF training samples (points and signed distances) of normalised meshes (resumes).
@@ -356,16 +372,16 @@ def extract(
     min_points: Annotated[int, typer.Option(min=1, help="Fewest points a frame needs after ground removal.")] = config_default(ExtractConfig, "min_points"),
     margin: Annotated[float, typer.Option(help="Box enlargement on every side before cropping, metres.")] = config_default(ExtractConfig, "margin_m"),
     ground_height: Annotated[float, typer.Option(help="Points lower than the box bottom plus this (metres) are ground.")] = config_default(ExtractConfig, "ground_height_m"),
-    split: Annotated[str, typer.Option(help="Split name of every extracted vehicle.")] = config_default(pcgen.extract.job.extract_dataset, "split"),
+    split: Annotated[str, typer.Option(help="Split name of every extracted vehicle.")] = DEFAULT_SPLIT,
     lidar: Annotated[Optional[str], typer.Option(help="Sensor name for the lidar column (default: kitti for KITTI, else unknown).")] = config_default(ExtractConfig, "lidar"),
     id_prefix: Annotated[Optional[str], typer.Option(help="Instance id prefix (default: the format name).")] = config_default(ExtractConfig, "id_prefix"),
     bin_columns: Annotated[int, typer.Option(min=3, help="float32 values per point in .bin scans (x y z intensity ...).")] = config_default(ExtractConfig, "bin_columns"),
     workers: WorkersOpt = WORKERS,
     executor: ExecutorOpt = EXECUTOR,
     ray_address: RayAddressOpt = RAY_ADDRESS,
-    max_rows: Annotated[int, typer.Option(min=1, help="Roll over to a new shard after this many sweeps.")] = config_default(pcgen.extract.job.extract_dataset, "max_rows"),
-    shard_instances: ShardInstancesOpt = config_default(pcgen.extract.job.extract_dataset, "shard_instances"),
-    overwrite: OverwriteOpt = config_default(pcgen.extract.job.extract_dataset, "overwrite"),
+    max_rows: Annotated[int, typer.Option(min=1, help="Roll over to a new shard after this many sweeps.")] = config_default(EXTRACT_JOB, "max_rows"),
+    shard_instances: ShardInstancesOpt = config_default(EXTRACT_JOB, "shard_instances"),
+    overwrite: OverwriteOpt = config_default(EXTRACT_JOB, "overwrite"),
     verbose: VerboseOpt = False,
 ) -> None:
     """Extract real sweep sets of labelled vehicles from LiDAR scans into sweep shards (resumes).
@@ -426,6 +442,9 @@ def validate(
 @app.command()
 def lidars() -> None:
     """List the LiDAR presets with their key numbers."""
+    from rich.console import Console
+    from rich.table import Table
+
     from pcgen.lidar import list_presets
 
     table = Table(title="LiDAR presets")
@@ -454,7 +473,7 @@ def preview(
         path = preview_dataset(out, png, instance)
     except (KeyError, FileNotFoundError, ValueError) as exc:
         _fail(str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc))  # str(KeyError) adds quotes
-    console.print(f"wrote {path}")
+    _console().print(f"wrote {path}")
 
 
 @meshes_app.command("list")
@@ -496,11 +515,11 @@ def meshes_export(
     except MeshError as exc:
         _fail(str(exc))
     written, failures = export_meshes(items, out, fmt)
-    console.print(f"wrote {len(written)} meshes to {out}")
+    _console().print(f"wrote {len(written)} meshes to {out}")
     from rich.markup import escape
 
     for f in failures:
-        console.print(f"[yellow]failed[/] {escape(f['instance_id'])}: {escape(f['reason'])}", highlight=False)
+        _console().print(f"[yellow]failed[/] {escape(f['instance_id'])}: {escape(f['reason'])}", highlight=False)
     exit_job(len(written), len(failures), "mesh", out)
 
 
@@ -509,11 +528,11 @@ def compare(
     sim: Annotated[str, typer.Argument(help="Simulated sweep folder (e.g. pcgen render --poses REAL output).")],
     real: Annotated[str, typer.Argument(help="Real sweep folder (e.g. pcgen extract output).")],
     out: Annotated[str, typer.Option("--out", help="Folder for sweeps.csv, summary.json, report.md and figures/.")],
-    lidar: Annotated[str, typer.Option(help="Sensor whose beam table estimates the rings of rows with ring -1 (real rows): preset or .toml/.json/.yaml file.")] = config_default(pcgen.compare.CompareConfig, "lidar"),
-    alpha: Annotated[float, typer.Option(min=0.0, help="DCD alpha per metre: exp(-alpha d) of the nearest-neighbour distance d in metres (10: exp(-1) at 10 cm).")] = config_default(pcgen.compare.CompareConfig, "alpha_per_m"),
-    no_ring_offset: Annotated[bool, typer.Option("--no-ring-offset", help="Estimate rings from the nominal beam table as it is (no per-sweep elevation offset).")] = not config_default(pcgen.compare.CompareConfig, "ring_offset"),
-    figure_sweeps: Annotated[int, typer.Option(min=0, help="Sweeps drawn sim over real (spread over the real point counts).")] = config_default(pcgen.compare.CompareConfig, "figure_sweeps"),
-    no_figures: Annotated[bool, typer.Option("--no-figures", help="Write no PNG figures.")] = not config_default(pcgen.compare.CompareConfig, "figures"),
+    lidar: Annotated[str, typer.Option(help="Sensor whose beam table estimates the rings of rows with ring -1 (real rows): preset or .toml/.json/.yaml file.")] = config_default(CompareConfig, "lidar"),
+    alpha: Annotated[float, typer.Option(min=0.0, help="DCD alpha per metre: exp(-alpha d) of the nearest-neighbour distance d in metres (10: exp(-1) at 10 cm).")] = config_default(CompareConfig, "alpha_per_m"),
+    no_ring_offset: Annotated[bool, typer.Option("--no-ring-offset", help="Estimate rings from the nominal beam table as it is (no per-sweep elevation offset).")] = not config_default(CompareConfig, "ring_offset"),
+    figure_sweeps: Annotated[int, typer.Option(min=0, help="Sweeps drawn sim over real (spread over the real point counts).")] = config_default(CompareConfig, "figure_sweeps"),
+    no_figures: Annotated[bool, typer.Option("--no-figures", help="Write no PNG figures.")] = not config_default(CompareConfig, "figures"),
 ) -> None:
     """Compare simulated and real sweeps over the (instance_id, sweep_index) keys both folders hold: point
     counts, density-aware Chamfer distance, one-sided nearest-neighbour distances (metres), range, elevation,
@@ -532,11 +551,11 @@ def compare(
         _fail(str(exc))
     def num(v, digits=3):
         return "-" if v is None else f"{v:.{digits}f}"
-    console.print(f"{s['sweeps']} shared sweeps ({s['unmatched']['count']} unmatched): points sim {s['points_sim']}, real "
+    _console().print(f"{s['sweeps']} shared sweeps ({s['unmatched']['count']} unmatched): points sim {s['points_sim']}, real "
                   f"{s['points_real']}; median sim/real {num(s['median_count_ratio'], 2)}, median |ln ratio| "
                   f"{num(s['median_abs_log_count_ratio'])}; DCD mean {num(s['dcd_mean'])}; mean NN sim->real "
                   f"{num(s['nn_sim_to_real_m_mean'])} m, real->sim {num(s['nn_real_to_sim_m_mean'])} m", highlight=False)
-    console.print(f"wrote {out.rstrip('/')}/{{sweeps.csv,summary.json,report.md}} and {len(s['figures'])} figures", highlight=False)
+    _console().print(f"wrote {out.rstrip('/')}/{{sweeps.csv,summary.json,report.md}} and {len(s['figures'])} figures", highlight=False)
     exit_job(s["sweeps"], s["unmatched"]["count"], "sweep", out, "summary.json")
 
 
@@ -545,18 +564,19 @@ def fit_sensor(
     real: Annotated[str, typer.Argument(help="Real sweep folder (pcgen extract output) the replayed sweeps should match.")],
     meshes: Annotated[str, typer.Option("--meshes", help="Meshes to replay on: a folder of <instance_id>.ply (pcgen meshes match output) or any mesh source.")],
     out: Annotated[Path, typer.Option("--out", help="Sensor TOML to write (use it as --lidar FILE).")],
-    lidar: Annotated[str, typer.Option(help="Starting sensor (preset or file): its beams, range and FPA are kept, its drop and noise are where the search starts.")] = config_default(pcgen.fit_sensor.FitSensorConfig, "lidar"),
+    lidar: Annotated[str, typer.Option(help="Starting sensor (preset or file): its beams, range and FPA are kept, its drop and noise are where the search starts.")] = config_default(FitSensorConfig, "lidar"),
     report: Annotated[Optional[Path], typer.Option("--report", help="JSON report (default: --out with suffix .json).")] = None,
-    fit_fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help="Share of the vehicles (by sha256 of the instance id) fitted on; the rest are held out.")] = config_default(pcgen.fit_sensor.FitSensorConfig, "fit_fraction"),
-    seed: Annotated[int, typer.Option(help="Seed of the replay's phases and noise and drop streams.")] = config_default(pcgen.fit_sensor.FitSensorConfig, "seed"),
-    keep_columns: Annotated[bool, typer.Option("--keep-columns", help="Keep the sensor's columns instead of measuring them from the real azimuth step.")] = not config_default(pcgen.fit_sensor.FitSensorConfig, "fit_columns"),
-    passes: Annotated[int, typer.Option(min=1, help="Most coordinate-descent passes.")] = config_default(pcgen.fit_sensor.FitSensorConfig, "passes"),
-    alpha: Annotated[float, typer.Option(min=0.0, help="DCD alpha per metre (as pcgen compare).")] = config_default(pcgen.fit_sensor.FitSensorConfig, "alpha_per_m"),
-    occlusion: Annotated[str, typer.Option(help="auto (remove the replayed returns hidden by REAL's occluders, as pcgen render --poses does) or off.")] = config_default(pcgen.fit_sensor.FitSensorConfig, "occlusion"),
+    fit_fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help="Share of the vehicles (by sha256 of the instance id) fitted on; the rest are held out.")] = config_default(FitSensorConfig, "fit_fraction"),
+    seed: Annotated[int, typer.Option(help="Seed of the replay's phases and noise and drop streams.")] = config_default(FitSensorConfig, "seed"),
+    keep_columns: Annotated[bool, typer.Option("--keep-columns", help="Keep the sensor's columns instead of measuring them from the real azimuth step.")] = not config_default(FitSensorConfig, "fit_columns"),
+    passes: Annotated[int, typer.Option(min=1, help="Most coordinate-descent passes.")] = config_default(FitSensorConfig, "passes"),
+    alpha: Annotated[float, typer.Option(min=0.0, help="DCD alpha per metre (as pcgen compare).")] = config_default(FitSensorConfig, "alpha_per_m"),
+    occlusion: Annotated[str, typer.Option(help="auto (remove the replayed returns hidden by REAL's occluders, as pcgen render --poses does) or off.")] = config_default(FitSensorConfig, "occlusion"),
+    learned_drop: Annotated[str, typer.Option(help="auto (also fit a learned per-ray drop; write it when it beats the parametric fit on the held-out vehicles), on (write it) or off.")] = config_default(FitSensorConfig, "learned_drop"),
 ) -> None:
     """Fit the parametric ray drop (the sensor file's drop section) and range noise of a sensor so that pose-replayed sweeps of REAL
-    match the real ones (columns measured first), on a hash split of the vehicles; writes the sensor TOML and
-    a JSON report of before / after on the fit and held-out vehicles (docs/real-data.md).
+    match the real ones (columns measured first), then a learned per-ray drop, on a hash split of the vehicles; writes the
+    sensor TOML and a JSON report of before / after on the fit and held-out vehicles (docs/real-data.md).
 
     Exit code 0: fitted on every vehicle; 1: some vehicles could not be replayed (listed in the report); 2: nothing fitted."""
     check_output_file(out, "--out")
@@ -568,10 +588,10 @@ def fit_sensor(
     from pcgen.meshes.sources import MeshError
 
     config = FitSensorConfig(lidar=lidar, fit_fraction=fit_fraction, seed=seed, fit_columns=not keep_columns, passes=passes,
-                             alpha_per_m=alpha, occlusion=occlusion)
+                             alpha_per_m=alpha, occlusion=occlusion, learned_drop=learned_drop)
     try:
         r = run_fit(real, meshes, out, config, report_path,
-                    on_progress=lambda n, name, params, obj: console.print(f"pass {n + 1} {name}: objective {obj:.4f}", highlight=False))
+                    on_progress=lambda n, name, params, obj: _console().print(f"pass {n + 1} {name}: objective {obj:.4f}", highlight=False))
     except (DatasetError, MeshError, FitError) as exc:
         _fail(str(exc))
 
@@ -583,12 +603,20 @@ def fit_sensor(
                 f"median |ln ratio| {b['median_abs_log_count_ratio']:.3f} -> {a['median_abs_log_count_ratio']:.3f}, "
                 f"DCD {b['dcd_mean']:.3f} -> {a['dcd_mean']:.3f}")
     f = r["fitted"]
-    console.print(f"fitted: columns {f['columns']}, drop base {f['base_rate']:g}, grazing {f['grazing_rate']:g} from "
-                  f"{f['grazing_start_deg']:g} deg, far {f['far_rate']:g}; noise {f['range_noise_m']:g} m", highlight=False)
-    console.print(line("fit", "fit"), highlight=False)
-    console.print(line("held_out", "held out"), highlight=False)
-    console.print(f"occlusion: {r['occlusion']['note']}", highlight=False)
-    console.print(f"wrote {out} and {report_path}", highlight=False)
+    if f.get("learned") is not None:
+        w = f["learned"]
+        _console().print(f"fitted: columns {f['columns']}, learned drop (bias {w['bias']:.3g}, "
+                      + ", ".join(f"{k} {w[k]:.3g}" for k in w if k != "bias") + f"); noise {f['range_noise_m']:g} m", highlight=False)
+    else:
+        _console().print(f"fitted: columns {f['columns']}, drop base {f['base_rate']:g}, grazing {f['grazing_rate']:g} from "
+                      f"{f['grazing_start_deg']:g} deg, far {f['far_rate']:g}; noise {f['range_noise_m']:g} m", highlight=False)
+    learned = r.get("learned_drop") or {}
+    if "reason" in learned:
+        _console().print(f"learned drop: {learned['reason']}", highlight=False)
+    _console().print(line("fit", "fit"), highlight=False)
+    _console().print(line("held_out", "held out"), highlight=False)
+    _console().print(f"occlusion: {r['occlusion']['note']}", highlight=False)
+    _console().print(f"wrote {out} and {report_path}", highlight=False)
     exit_job(len(r["split"]["fit"]) + len(r["split"]["held_out"]) - len(r["failures"]), len(r["failures"]), "vehicle", out, str(report_path))
 
 
@@ -614,12 +642,12 @@ def meshes_match(
     from rich.markup import escape
 
     for m in report["matches"]:
-        console.print(f"{escape(m['instance_id'])}: {escape(m['model'])} (score {m['score']:.4f}; box "
+        _console().print(f"{escape(m['instance_id'])}: {escape(m['model'])} (score {m['score']:.4f}; box "
                       f"{' x '.join(f'{v:.2f}' for v in m['box_size_m'])} m, model as replayed "
                       f"{' x '.join(f'{v:.2f}' for v in m['replayed_dimensions_m'])} m)", highlight=False)
     for f in report["failures"]:
-        console.print(f"[yellow]failed[/] {escape(f['instance_id'])}: {escape(f['reason'])}", highlight=False)
-    console.print(f"wrote {len(report['matches'])} meshes and {MATCH_FILE} to {out} ({report['candidates']} candidates)")
+        _console().print(f"[yellow]failed[/] {escape(f['instance_id'])}: {escape(f['reason'])}", highlight=False)
+    _console().print(f"wrote {len(report['matches'])} meshes and {MATCH_FILE} to {out} ({report['candidates']} candidates)")
     exit_job(len(report["matches"]), len(report["failures"]), "vehicle", out, MATCH_FILE)
 
 

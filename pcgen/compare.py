@@ -63,6 +63,7 @@ import pyarrow as pa
 
 from data_manifests.opener import open_dataset
 from data_manifests.storage import Location, write_bytes_atomic
+from pcgen.compare_config import ALPHA_PER_M, CompareConfig  # re-exported: numpy-free, for the command line
 
 __all__ = [
     "ALPHA_PER_M", "CompareConfig", "CompareError", "SweepCloud", "dcd", "dcd_reference", "dcd_from_neighbours", "nn_distances",
@@ -70,8 +71,6 @@ __all__ = [
     "SWEEPS_CSV", "SUMMARY_JSON", "REPORT_MD",
 ]
 
-ALPHA_PER_M = 10.0
-"""Default DCD alpha, per metre: ``exp(-alpha d)`` is ``exp(-1)`` at d = 10 cm (module docstring)."""
 SWEEPS_CSV, SUMMARY_JSON, REPORT_MD, FIGURES = "sweeps.csv", "summary.json", "report.md", "figures"
 RANGE_EDGES_M = np.arange(0.0, 80.0 + 1e-9, 1.0)
 ELEVATION_EDGES_DEG = np.arange(-26.0, 4.0 + 1e-9, 0.25)
@@ -84,22 +83,6 @@ READ_COLUMNS = ("instance_id", "sweep_index", "points", "ring", "incidence_deg",
 
 class CompareError(ValueError):
     """Nothing to compare (no shared sweeps, an unusable sensor): the command's one-line error, exit 2."""
-
-
-@dataclass(frozen=True)
-class CompareConfig:
-    """Everything besides the two folders that decides what ``pcgen compare`` writes."""
-
-    lidar: str = "kitti"
-    """Sensor (preset or file) whose beam table rings are estimated against."""
-    alpha_per_m: float = ALPHA_PER_M
-    """DCD alpha, per metre."""
-    ring_offset: bool = True
-    """Estimate one elevation offset per sweep before taking the nearest beam (False: offset 0)."""
-    figure_sweeps: int = 4
-    """Sweeps drawn sim over real (0: no overlay figures)."""
-    figures: bool = True
-    """Write the PNG figures (False: CSV, JSON and report only)."""
 
 
 @dataclass

@@ -38,10 +38,19 @@ matches the counts (the count term alone; exact and cheap, one sort per sweep), 
 drop trade against each other along a ridge that plain coordinate descent climbs slowly.
 Deterministic (the streams come from ``seed``).
 
+Then, unless ``learned_drop`` is ``off``, a learned per-ray drop (:mod:`pcgen.lidar.learned_drop`, a logistic
+model on five features of each return) is fitted on the fit sweeps with the parametric drop off and the fitted
+noise: labels "the real sweep has a return in this replayed return's beam footprint" for the returns that are
+not occluded, one model per footprint of :data:`LABEL_TOLERANCES`, each bias profiled to the counts
+(:data:`BIAS_OFFSETS`), the footprint with the lower objective kept (:func:`_fit_learned`). With ``auto`` it is
+written only when its objective on the *held-out* vehicles is lower than the parametric fit's (``on``: always);
+the report's ``learned_drop`` says what was tried, written, and why.
+
 Writes the sensor as an ordinary TOML file (``--lidar fitted.toml`` reads it; every field
 commented) and a JSON report (``report``, default beside it with suffix ``.json``): the split, the
 start and fitted values, the measured column step, every pass, and before / after on the fit and the
-held-out vehicles (median count ratio, median |ln ratio|, mean DCD, roughness). Vehicles without a
+held-out vehicles (median count ratio, median |ln ratio|, mean DCD, roughness; ``after`` is the written
+sensor, ``parametric`` the parametric stage), and ``learned_drop``. Vehicles without a
 mesh or whose sweeps all miss it are left out and listed (``failures``).
 
 No torch, no mvdeepsdf (nearest neighbours: ``scipy.spatial.cKDTree`` through :mod:`pcgen.compare`).
@@ -62,7 +71,9 @@ import numpy as np
 
 from data_manifests.storage import Location, write_bytes_atomic
 from pcgen.compare import ALPHA_PER_M, azimuth_steps_deg, dcd_from_neighbours, elevation_deg, estimate_rings, read_sweeps
+from pcgen.fit_sensor_config import FitSensorConfig  # re-exported: numpy-free, for the command line
 from pcgen.lidar import DropModel, LidarConfig, SensorConfigError, resolve_lidar
+from pcgen.lidar.learned_drop import FEATURES, LearnedDrop, fit_logistic, inclination_ranks, ray_features
 from pcgen.occlusion import OcclusionConfig, footprint_ranges, occluded_mask
 
 __all__ = ["FitSensorConfig", "FitError", "GRIDS", "PARAMETERS", "COLUMN_ROUNDING", "split_instances",
@@ -87,30 +98,16 @@ W_DCD = 1.0
 W_ROUGH = 0.5
 DCD_SWEEPS = 64
 """The objective's DCD term is the mean over at most this many fit sweeps (evenly spread); reports use all."""
+LABEL_TOLERANCES = (0.5, 1.0)
+"""Footprint half-sizes (column steps and beam spacings) tried for the learned drop's labels: a replayed
+return is labelled *kept* when the real sweep has a return in that footprint around its beam."""
+BIAS_OFFSETS = tuple(round(0.05 * k, 2) for k in range(-60, 61))
+"""Offsets (-3 .. 3) added to the logistic model's bias to match the fit sweeps' counts (profiled like the base rate)."""
+LEARNED_DROP_MODES = ("auto", "on", "off")
 
 
 class FitError(ValueError):
     """Nothing to fit (no usable vehicle, a bad sensor or fraction): one line, exit 2."""
-
-
-@dataclass(frozen=True)
-class FitSensorConfig:
-    """Everything besides the folders and meshes that decides the fit."""
-
-    lidar: str = "kitti"
-    """The starting sensor (preset or file): its beams, range and FPA are kept, its drop and noise are the start."""
-    fit_fraction: float = 0.5
-    """Share of the vehicles (by the sha256 of the instance id) in the fit set; the rest are held out."""
-    seed: int = 0
-    """Seed of the replay's phases (rows without one) and of the noise and drop streams."""
-    fit_columns: bool = True
-    """Measure ``columns`` from the real azimuth step first (False: keep the sensor's)."""
-    passes: int = 3
-    """Most coordinate-descent passes."""
-    alpha_per_m: float = ALPHA_PER_M
-    """DCD alpha, per metre."""
-    occlusion: str = OcclusionConfig().mode
-    """Occlusion by the real occluders of the folder, as ``pcgen render --poses --occlusion``: ``auto`` or ``off``."""
 
 
 # -- the split -------------------------------------------------------------------------------------------
@@ -188,6 +185,14 @@ class _Sweep:
     """(N,) canonical range of the nearest real occluder in each return's beam footprint (``inf``: none, or
     occlusion off; :func:`pcgen.occlusion.footprint_ranges`)."""
     occlusion: OcclusionConfig
+    column: np.ndarray
+    """(N,) azimuth column of each return."""
+    rank: np.ndarray
+    """(N,) place of each return's beam in the sensor's beams sorted by inclination."""
+    z_bounds: tuple[float, float]
+    """The mesh box's lowest and highest z, canonical units (the learned drop's height feature)."""
+    labels: dict[float, np.ndarray]
+    """Per tolerance of :data:`LABEL_TOLERANCES`: (N,) bool, the real sweep has a return in that footprint."""
 
 
 def _cast(items, lidar: LidarConfig, seed: int, real: dict, failures: list[dict],
@@ -222,6 +227,8 @@ def _cast(items, lidar: LidarConfig, seed: int, real: dict, failures: list[dict]
         phases = [p.phase_deg if p.phase_deg is not None else float(d) for p, d in zip(item.poses, drawn)]
         origins = [np.asarray(p.origin, np.float64) for p in item.poses]
         caster = make_caster(mesh.vertices, mesh.faces, "open3d")
+        ranks = inclination_ranks(clean.inclinations_deg)
+        z_bounds = (float(mesh.bounds[0][2]), float(mesh.bounds[1][2]))
         scans = scan_sweeps(caster, clean, origins, phases, mpu, [None] * len(origins), mesh.bounds)
         if not any(len(s) for s in scans):
             failures.append({"instance_id": iid, "reason": f"all {len(scans)} replayed sweeps have 0 points"})
@@ -244,9 +251,13 @@ def _cast(items, lidar: LidarConfig, seed: int, real: dict, failures: list[dict]
             if occlusion.active and item.occluders is not None:
                 occ = footprint_ranges(clean, phase, origin, scan.ring, scan.column,
                                        item.occluders.of_sweep(p.sweep_index), occlusion)
+            labels = {t: np.isfinite(footprint_ranges(clean, phase, origin, scan.ring, scan.column, r.points / mpu,
+                                                      OcclusionConfig(azimuth_tolerance_steps=t, elevation_tolerance_spacings=t)))
+                      for t in LABEL_TOLERANCES}
             sweeps.append(_Sweep(key, mpu, origin, unit, rng_u, scan.incidence_deg.astype(np.float64), ring,
                                  normal, uniform, np.lexsort((az, ring)), az, r.points, r.origin,
-                                 cKDTree(r.points) if len(r.points) else None, occ, occlusion))
+                                 cKDTree(r.points) if len(r.points) else None, occ, occlusion,
+                                 scan.column.astype(np.int64), ranks[ring], z_bounds, labels))
         out[iid] = sweeps
     return out
 
@@ -256,16 +267,37 @@ def _hidden(s: _Sweep, rng_u: np.ndarray) -> np.ndarray:
     return occluded_mask(s.occluder_range, rng_u.astype(np.float32), s.mpu, s.occlusion)
 
 
+def _noisy_range(s: _Sweep, lidar: LidarConfig) -> np.ndarray:
+    """(N,) the returns' ranges after ``lidar``'s range noise, canonical units (the renderer's arithmetic)."""
+    if lidar.range_noise_m > 0:
+        return np.maximum(s.range_u + s.normal * (lidar.range_noise_m / s.mpu), 0.0)
+    return s.range_u
+
+
+def _features(s: _Sweep, lidar: LidarConfig, rng_u: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+    """(N, 5) the learned drop's features of the returns at ranges ``rng_u`` (:func:`pcgen.lidar.learned_drop.ray_features`)."""
+    z = s.origin_u[2] + s.unit[:, 2] * rng_u
+    return ray_features(s.rank, s.column, lidar.columns, lidar.inclinations_deg, s.ring, rng_u * s.mpu,
+                        np.cos(np.radians(s.incidence)), z, s.z_bounds, ~hidden)
+
+
+def _keep_probability(s: _Sweep, lidar: LidarConfig, rng_u: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+    """(N,) keep probability of each return under ``lidar``'s drop (parametric times learned), as the renderer."""
+    p = lidar.drop.keep_probability(s.incidence, rng_u * s.mpu, lidar.max_range_m)
+    if lidar.drop.learned is not None:
+        p = p * lidar.drop.learned.keep_probability(_features(s, lidar, rng_u, hidden))
+    return p
+
+
 def _simulate(s: _Sweep, lidar: LidarConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(kept mask, ranges in canonical units, points in metres of the kept returns) of one sweep under
     ``lidar``'s noise and drop (the renderer's arithmetic)."""
-    rng_u = s.range_u
-    if lidar.range_noise_m > 0:
-        rng_u = np.maximum(rng_u + s.normal * (lidar.range_noise_m / s.mpu), 0.0)
+    rng_u = _noisy_range(s, lidar)
+    hidden = _hidden(s, rng_u)
     keep = np.ones(len(rng_u), bool)
     if not lidar.drop.is_off:
-        keep = s.uniform < lidar.drop.keep_probability(s.incidence, rng_u * s.mpu, lidar.max_range_m)
-    keep &= ~_hidden(s, rng_u)
+        keep = s.uniform < _keep_probability(s, lidar, rng_u, hidden)
+    keep &= ~hidden
     pts = (s.origin_u[None] + s.unit[keep] * rng_u[keep][:, None]) * s.mpu
     return keep, rng_u, pts
 
@@ -277,15 +309,14 @@ def _profile_base(sweeps: list[_Sweep], lidar: LidarConfig) -> float:
     ``u / p < 1 - base``: the counts of every grid value come from one sort per sweep. Ties: the smallest rate.
     """
     grid = np.asarray(GRIDS["base_rate"], np.float64)
-    other = dataclasses.replace(lidar.drop, base_rate=0.0)
+    other = dataclasses.replace(lidar, drop=dataclasses.replace(lidar.drop, base_rate=0.0))
     terms = []
     for s in sweeps:
-        rng_u = s.range_u
-        if lidar.range_noise_m > 0:
-            rng_u = np.maximum(rng_u + s.normal * (lidar.range_noise_m / s.mpu), 0.0)
-        p = other.keep_probability(s.incidence, rng_u * s.mpu, lidar.max_range_m)
+        rng_u = _noisy_range(s, lidar)
+        hidden = _hidden(s, rng_u)
+        p = _keep_probability(s, other, rng_u, hidden)
         with np.errstate(divide="ignore"):
-            q = np.sort(np.where((p > 0) & ~_hidden(s, rng_u), s.uniform / np.maximum(p, 1e-300), np.inf))
+            q = np.sort(np.where((p > 0) & ~hidden, s.uniform / np.maximum(p, 1e-300), np.inf))
         counts = np.searchsorted(q, 1.0 - grid, side="left")
         terms.append(np.abs(np.log((counts + 1.0) / (len(s.real_points) + 1.0))))
     score = np.median(np.stack(terms), axis=0)
@@ -349,6 +380,63 @@ def _params(lidar: LidarConfig) -> dict[str, float]:
     return {p: _value(lidar, p) for p in PARAMETERS}
 
 
+# -- the learned drop ------------------------------------------------------------------------------------
+def _logit(u: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore"):
+        return np.log(u) - np.log1p(-u)
+
+
+def _profile_bias(sweeps: list[_Sweep], lidar: LidarConfig) -> float:
+    """The offset of :data:`BIAS_OFFSETS` that, added to the bias of ``lidar``'s learned drop (its parametric
+    drop off), best matches the counts of ``sweeps`` (the count term alone; ties: the smallest offset in size).
+
+    A return is kept when ``u < sigmoid(z + offset)``, i.e. when ``logit(u) - z < offset``: one sort per sweep."""
+    model = lidar.drop.learned
+    offsets = np.asarray(BIAS_OFFSETS, np.float64)
+    terms = []
+    for s in sweeps:
+        rng_u = _noisy_range(s, lidar)
+        hidden = _hidden(s, rng_u)
+        z = model.bias + _features(s, lidar, rng_u, hidden) @ model.weights
+        q = np.sort((_logit(s.uniform) - z)[~hidden])
+        counts = np.searchsorted(q, offsets, side="left")
+        terms.append(np.abs(np.log((counts + 1.0) / (len(s.real_points) + 1.0))))
+    score = np.median(np.stack(terms), axis=0)
+    best = np.flatnonzero(score <= score.min() + 1e-12)
+    return float(offsets[best[np.argmin(np.abs(offsets[best]))]])
+
+
+def _fit_learned(sweeps: list[_Sweep], lidar: LidarConfig, evaluate) -> tuple[LidarConfig, dict]:
+    """The learned drop fitted on ``sweeps``: ``lidar`` (the parametric fit) with its parametric drop off and a
+    :class:`~pcgen.lidar.learned_drop.LearnedDrop` instead, and what was tried.
+
+    For each label footprint of :data:`LABEL_TOLERANCES`: logistic regression of "the real sweep has a return in
+    this replayed return's footprint" on the features of the replayed returns that are not occluded (at the
+    fitted range noise), then the bias profiled to the counts (:func:`_profile_bias`); the footprint with the
+    lower objective (``evaluate``) is kept."""
+    base = dataclasses.replace(lidar, drop=DropModel())
+    tried: dict[str, dict] = {}
+    best = None
+    for t in LABEL_TOLERANCES:
+        xs, ys = [], []
+        for s in sweeps:
+            rng_u = _noisy_range(s, base)
+            hidden = _hidden(s, rng_u)
+            xs.append(_features(s, base, rng_u, hidden)[~hidden])
+            ys.append(s.labels[t][~hidden])
+        y = np.concatenate(ys)
+        model = fit_logistic(np.concatenate(xs), y)
+        offset = _profile_bias(sweeps, dataclasses.replace(base, drop=DropModel(learned=model)))
+        candidate = dataclasses.replace(base, drop=DropModel(learned=dataclasses.replace(model, bias=model.bias + offset)))
+        objective = evaluate(candidate)["objective"]
+        tried[f"{t:g}"] = {"returns": int(len(y)), "labelled_kept": float(y.mean()) if len(y) else None,
+                           "bias_offset": offset, "objective": objective,
+                           "model": dataclasses.asdict(candidate.drop.learned)}
+        if best is None or objective < best[0] - 1e-12:
+            best = (objective, t, candidate)
+    return best[2], {"label_tolerances": tried, "chosen_tolerance": best[1]}
+
+
 # -- the TOML --------------------------------------------------------------------------------------------
 def _toml_str(s: str) -> str:
     return json.dumps(s)  # a JSON string is a TOML basic string
@@ -377,12 +465,27 @@ def sensor_toml(lidar: LidarConfig, notes: dict) -> str:
         *[f"    {r}," for r in rows],
         "]",
         "",
-        "[drop]                         # parametric ray drop, fitted by coordinate descent (pcgen/fit_sensor.py)",
+        ("[drop]                         # parametric ray drop, fitted by coordinate descent (pcgen/fit_sensor.py)"
+         if d.learned is None else
+         "[drop]                         # parametric ray drop: off, the learned model below replaces it"),
         f"base_rate = {d.base_rate!r}               # probability that any return is dropped",
         f"grazing_start_deg = {d.grazing_start_deg!r}      # grazing drop grows quadratically from this incidence ...",
         f"grazing_rate = {d.grazing_rate!r}            # ... to this drop probability at 90 deg incidence",
         f"far_rate = {d.far_rate!r}                # drop probability at max_range_m (quadratic in range)",
     ]
+    if d.learned is not None:
+        m = d.learned
+        lines += [
+            "",
+            "[drop.learned]                 # learned per-ray drop (pcgen/lidar/learned_drop.py), fitted by logistic regression:",
+            "                               # keep = sigmoid(bias + sum of weight * feature), times the [drop] rates above",
+            f"bias = {m.bias!r}",
+            f"log_range_m = {m.log_range_m!r}          # weight of ln(range in metres)",
+            f"cos_incidence = {m.cos_incidence!r}        # weight of |cos| of the incidence angle",
+            f"inclination_deg = {m.inclination_deg!r}      # weight of the beam's inclination, degrees",
+            f"height_fraction = {m.height_fraction!r}      # weight of the height in the mesh box (0 bottom, 1 roof)",
+            f"neighbour_fraction = {m.neighbour_fraction!r}   # weight of the share of the 24 neighbouring beams that return",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -420,6 +523,8 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
     start_time = time.perf_counter()
     if not 0.0 < config.fit_fraction <= 1.0:
         raise FitError(f"--fit-fraction {config.fit_fraction}: give a share in (0, 1]")
+    if config.learned_drop not in LEARNED_DROP_MODES:
+        raise FitError(f"--learned-drop {config.learned_drop!r}: choose {', '.join(LEARNED_DROP_MODES)}")
     try:
         start = resolve_lidar(config.lidar)
     except SensorConfigError as exc:
@@ -462,7 +567,7 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
         return _with(lidar, "base_rate", _profile_base(groups["fit"], lidar))
 
     def evaluate(lidar: LidarConfig) -> dict:
-        key = tuple(_params(lidar).values())
+        key = (*_params(lidar).values(), lidar.drop.learned)
         if key not in cache:
             cache[key] = _measure(groups["fit"], lidar, config.alpha_per_m, rough_real["fit"], step_fit, dcd_subset)
         return cache[key]
@@ -515,13 +620,37 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
     else:
         before, columns_only = compare_all(start), None
     after = compare_all(fitted)
+    parametric = after
+    learned_info: dict[str, Any] = {"mode": config.learned_drop}
+    written = fitted
+    if config.learned_drop != "off":
+        candidate, info = _fit_learned(groups["fit"], fitted, evaluate)
+        candidate = dataclasses.replace(candidate, name=out.stem, description=(
+            f"{start.name} fitted to {Path(str(real)).name} by pcgen fit-sensor: {sensor.columns} columns, "
+            f"learned drop (logistic on {len(FEATURES)} features), noise {fitted.range_noise_m:g} m"))
+        learned_after = compare_all(candidate)
+        held_p = (parametric.get("held_out") or {}).get("objective")
+        held_l = (learned_after.get("held_out") or {}).get("objective")
+        if config.learned_drop == "on":
+            adopted, reason = True, "--learned-drop on"
+        elif held_p is None or held_l is None:
+            adopted, reason = False, "no held-out vehicle to judge it on: the parametric fit is written"
+        else:
+            adopted = held_l < held_p
+            reason = (f"held-out objective {held_l:.4f} (learned) vs {held_p:.4f} (parametric): "
+                      + ("the learned drop is written" if adopted else "the parametric fit is written"))
+        learned_info.update(info, fit=learned_after["fit"], held_out=learned_after["held_out"], adopted=adopted,
+                            reason=reason, model=dataclasses.asdict(candidate.drop.learned))
+        if adopted:
+            written, after = candidate, learned_after
 
     report_obj = {
         "real": real_info,
         "meshes": meshes,
         "start_sensor": start.name,
         "start": {"columns": start.columns, **_params(start)},
-        "fitted": {"columns": fitted.columns, **_params(fitted)},
+        "fitted": {"columns": written.columns, **_params(written),
+                   "learned": dataclasses.asdict(written.drop.learned) if written.drop.learned is not None else None},
         "config": dataclasses.asdict(config),
         "split": {"rule": f"vehicles sorted by sha256(instance_id); the first max(1, round({config.fit_fraction} * n)) fit, "
                           "the rest held out", "fit": fit_ids, "held_out": held_ids},
@@ -535,6 +664,8 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
         "before": before,
         "columns_only": columns_only,
         "after": after,
+        "parametric": parametric,
+        "learned_drop": learned_info,
         "failures": failures,
         "sensor_file": str(out),
         "seconds": None,
@@ -542,7 +673,7 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
     notes = {"when": time.strftime("%Y-%m-%d"), "start": start.name, "real": real_info["location"], "meshes": meshes,
              "fit_count": len(fit_ids), "held_out_count": len(held_ids), "report": report_path.name,
              "columns_note": columns_note}
-    text = sensor_toml(fitted, notes)
+    text = sensor_toml(written, notes)
     write_bytes_atomic(out, text.encode())
     report_obj["seconds"] = round(time.perf_counter() - start_time, 2)
     write_bytes_atomic(report_path, (json.dumps(report_obj, indent=1, allow_nan=False, default=str) + "\n").encode())

@@ -31,6 +31,7 @@ from data_manifests.jobs import (
 )
 from data_manifests.storage import Location
 from pcgen import __version__
+from pcgen.job_defaults import RENDER_JOB
 from pcgen.meshes.sources import MeshError, MeshItem, load_mesh
 from pcgen.raycast import check_backend
 from pcgen.render import RenderConfig, render_mesh, sweeps_to_table
@@ -127,10 +128,10 @@ def render_dataset(
     workers: int = 1,
     executor: ExecutorConfig | None = None,
     splits: dict[str, str] | None = None,
-    max_rows: int = 1200,
+    max_rows: int = RENDER_JOB.max_rows,
     max_bytes: int = 128 * 2**20,
-    shard_instances: int | None = None,
-    overwrite: bool = False,
+    shard_instances: int | None = RENDER_JOB.shard_instances,
+    overwrite: bool = RENDER_JOB.overwrite,
     on_progress: Callable[[int, int, str], None] | None = None,
     job_extra: dict | None = None,
 ) -> RenderSummary:

@@ -23,10 +23,12 @@ makes 2000, 0.18 deg; a finer replay grid, e.g. the ``kitti`` preset's 4000 colu
 of its beams between the real points uncovered, about every second one).
 
 The test is geometric and per return: it uses the return's beam (ring, column) and its recorded range
-(after range noise), and it runs on the finished sweep, after ray drop. The renderer draws the noise
-and drop numbers of every geometric return before anything is removed, so the returns that are not
-occluded keep their noise and drop draws: the occluded replay is exactly the unoccluded one (its
-bytes with ``--occlusion off``) minus the occluded returns, whatever the worker count. Deciding on the
+(after range noise); the replay hands it to the scan (:data:`pcgen.scan.Hider`), which applies it after
+the noise and before the drop. The renderer draws the noise and drop numbers of every geometric return
+before anything is removed, so the returns that are not occluded keep their noise and drop draws: with
+a parametric drop the occluded replay is exactly the unoccluded one (its bytes with ``--occlusion off``)
+minus the occluded returns, whatever the worker count; a learned drop also counts the occluded beams
+as missing neighbours (:mod:`pcgen.lidar.learned_drop`). Deciding on the
 noisy range rather than the noise-free hit changes the outcome only for an occluder within a few
 noise sigmas (centimetres) of ``margin_m`` in front of the surface.
 
@@ -46,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pcgen.lidar import LidarConfig
+from pcgen.occlusion_config import OCCLUSION_MODES, OcclusionConfig  # re-exported: numpy-free, for the command line
 
 __all__ = [
     "OCCLUDERS_DIR",
@@ -63,63 +66,12 @@ __all__ = [
 
 OCCLUDERS_DIR = "occluders"
 """Folder (inside an extraction's output) of the per-vehicle occluder files."""
-OCCLUSION_MODES = ("auto", "off")
-"""``auto``: use the poses folder's occluders when it has them; ``off``: never."""
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 """The fixed member time of an occluders file (the same bytes for the same points)."""
 
 
 class OccludersError(ValueError):
     """An occluders file cannot be used; the message names the file and what is wrong."""
-
-
-@dataclass(frozen=True)
-class OcclusionConfig:
-    """How replayed returns are occluded by the real scene (module docstring); saved in the replay's config."""
-
-    mode: str = "auto"
-    """``auto`` (use the poses folder's occluders when it has them) or ``off``."""
-    margin_m: float = 0.3
-    """A real point occludes a return only when nearer than the simulated hit by more than this (metres):
-    above the disagreement of a CAD mesh with the real surface along a ray (the real and replayed sweeps
-    of KITTI lie 6 to 14 cm apart per track, 15 to 25 cm on average between nearest neighbours) and the
-    label box's error, so the vehicle's own points just outside its grown box never hide it; small
-    enough that a car parked half a metre in front still does."""
-    azimuth_tolerance_steps: float = 0.5
-    """Half-width of the footprint in azimuth, in column steps of the replay sensor (at most 1)."""
-    elevation_tolerance_spacings: float = 0.5
-    """Half-height of the footprint, in gaps to the neighbouring beam below / above (at most 1)."""
-    active: bool = False
-    """Set by the replay: ``mode`` is auto and the poses folder has occluders (:meth:`resolved`)."""
-
-    def __post_init__(self) -> None:
-        if self.mode not in OCCLUSION_MODES:
-            raise ValueError(f"--occlusion {self.mode!r}: choose {' or '.join(OCCLUSION_MODES)}")
-        if not self.margin_m >= 0:
-            raise ValueError(f"occlusion margin must be >= 0 m, got {self.margin_m}")
-        for name in ("azimuth_tolerance_steps", "elevation_tolerance_spacings"):
-            value = getattr(self, name)
-            if not 0.0 < value <= 1.0:
-                raise ValueError(f"occlusion {name} must be in (0, 1], got {value}")
-        if self.active and self.mode != "auto":
-            raise ValueError("occlusion cannot be active with mode 'off'")
-
-    def resolved(self, instances_with_occluders: int) -> "OcclusionConfig":
-        """The config as applied to a poses folder with occluder files for that many vehicles."""
-        return OcclusionConfig(self.mode, self.margin_m, self.azimuth_tolerance_steps, self.elevation_tolerance_spacings,
-                               active=self.mode == "auto" and instances_with_occluders > 0)
-
-    def to_dict(self) -> dict:
-        """JSON-ready, with what was done in words (``note``)."""
-        if self.mode == "off":
-            note = "off: no occlusion"
-        elif self.active:
-            note = "auto: returns behind the real occluders of the poses folder are removed"
-        else:
-            note = "auto: the poses folder has no occluders (extracted without them, or rendered): no occlusion"
-        return {"mode": self.mode, "active": self.active, "margin_m": self.margin_m,
-                "azimuth_tolerance_steps": self.azimuth_tolerance_steps,
-                "elevation_tolerance_spacings": self.elevation_tolerance_spacings, "note": note}
 
 
 # -- the occluders file ---------------------------------------------------------------------------------

@@ -9,10 +9,12 @@ chosen per instance and every sweep's azimuth lies in that half.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
-from pcgen.seeding import instance_rng
+# numpy is imported by sample_poses: the command line reads PoseConfig's defaults at start-up.
 
 __all__ = ["PoseConfig", "SensorPose", "sample_poses"]
 
@@ -60,6 +62,10 @@ def sample_poses(config: PoseConfig, seed: int, instance_id: str, ground_z: floa
 
     ``ground_z`` is the ground plane height in the canonical frame (the mesh's minimum z).
     """
+    import numpy as np
+
+    from pcgen.seeding import instance_rng
+
     rng = instance_rng(seed, instance_id, "poses")
     side = 1.0 if rng.random() < 0.5 else -1.0
     theta = side * rng.uniform(0.0, 180.0, config.sweeps)

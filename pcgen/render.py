@@ -5,61 +5,21 @@ The batch job over many vehicles (workers, shards, manifest, resume) is in :mod:
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
 
 from data_manifests import SWEEPS
 from data_manifests.arrow_arrays import bool_array, fixed_size_list_array, full_array, list_array, numeric_array, string_array
-from pcgen.lidar import LidarConfig
 from pcgen.meshes.sources import LoadedMesh, MeshError
-from pcgen.poses import PoseConfig, SensorPose, sample_poses
+from pcgen.poses import SensorPose, sample_poses
 from pcgen.raycast import make_caster
+from pcgen.render_config import RenderConfig  # re-exported: numpy-free, for the command line
 from pcgen.scan import SweepPoints, scan_sweeps
 from pcgen.seeding import instance_rng
 
 __all__ = ["RenderConfig", "RenderedSweep", "render_mesh", "sweeps_to_table"]
-
-
-@dataclass(frozen=True)
-class RenderConfig:
-    """Everything that decides the content of a sweep data set."""
-
-    lidar: LidarConfig
-    """The sensor (noise and drop included unless ``noise`` is false)."""
-    poses: PoseConfig = field(default_factory=PoseConfig)
-    """The pose protocol."""
-    seed: int = 0
-    """Global seed; each instance's randomness comes from (seed, instance id) alone."""
-    noise: bool = True
-    """False: no range noise and no ray drop (exact geometry)."""
-    backend: str = "open3d"
-    """Ray-casting back end: ``open3d`` (faster scene builds, the default) or ``embreex``; both Embree."""
-    cull: bool = True
-    """Cast only the beams that can reach the vehicle's bounding box (same output, faster)."""
-
-    def __post_init__(self) -> None:
-        effective = self.lidar if self.noise else self.lidar.without_noise()
-        object.__setattr__(self, "_effective", effective)  # frozen; derived once
-
-    @property
-    def effective_lidar(self) -> LidarConfig:
-        """The sensor as rendered: noise and drop removed when ``noise`` is false."""
-        return self.__dict__["_effective"]
-
-    def to_dict(self) -> dict:
-        """JSON-ready resolved config, saved in the manifest (its hash guards resume)."""
-        return {
-            "lidar": self.effective_lidar.to_dict(),
-            "lidar_config_hash": self.effective_lidar.config_hash(),
-            "poses": dataclasses.asdict(self.poses),
-            "seed": self.seed,
-            "noise": self.noise,
-            "backend": self.backend,
-            "cull": self.cull,
-        }
 
 
 @dataclass(frozen=True)
@@ -89,7 +49,8 @@ def render_mesh(loaded: LoadedMesh, config: RenderConfig) -> list[RenderedSweep]
     phases = instance_rng(config.seed, iid, "phase").uniform(0.0, 360.0, len(poses))
     rngs = [instance_rng(config.seed, iid, f"noise/{k}") if config.noise else None for k in range(len(poses))]
     scans = scan_sweeps(
-        caster, lidar, [p.origin for p in poses], [float(x) for x in phases], mesh.metres_per_unit, rngs, bounds
+        caster, lidar, [p.origin for p in poses], [float(x) for x in phases], mesh.metres_per_unit, rngs, bounds,
+        box=mesh.bounds,
     )
     if scans and not any(len(scan) for scan in scans):
         lo, hi = mesh.bounds

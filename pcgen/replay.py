@@ -73,10 +73,10 @@ from pcgen.occlusion import OcclusionConfig, Occluders, OccludersError, footprin
 from pcgen.poses import SensorPose
 from pcgen.raycast import check_backend, make_caster
 from pcgen.render import RenderedSweep, sweeps_to_table
-from pcgen.scan import SweepPoints, scan_sweeps
+from pcgen.scan import Hider, scan_sweeps
 from pcgen.seeding import instance_rng
 
-__all__ = ["ReplayConfig", "PoseRow", "ReplayItem", "ReplayPlan", "plan_replay", "occlude_sweep", "replay_instance",
+__all__ = ["ReplayConfig", "PoseRow", "ReplayItem", "ReplayPlan", "plan_replay", "occlusion_hider", "replay_instance",
            "replay_dataset"]
 
 POSE_COLUMNS = ("instance_id", "sweep_index", "sensor_origin", "azimuth_deg", "range", "height", "azimuth_phase_deg",
@@ -289,20 +289,18 @@ def _loaded_for(item: ReplayItem) -> LoadedMesh:
     return LoadedMesh(item=dataclasses.replace(loaded.item, instance_id=item.instance_id), mesh=mesh, sha256=loaded.sha256)
 
 
-def occlude_sweep(scan: SweepPoints, occluders: np.ndarray, lidar: LidarConfig, phase_deg: float, origin: np.ndarray,
-                  metres_per_unit: float, config: OcclusionConfig) -> tuple[SweepPoints, int]:
-    """``scan`` without its returns hidden by ``occluders`` ((K, 3) canonical points of the same sweep, seen
-    from ``origin`` (3,); :mod:`pcgen.occlusion`), and how many were removed."""
-    if len(scan) == 0 or len(occluders) == 0:
-        return scan, 0
-    ranges = footprint_ranges(lidar, phase_deg, origin, scan.ring, scan.column, occluders, config)
-    hidden = occluded_mask(ranges, scan.return_range, metres_per_unit, config)
-    if not hidden.any():
-        return scan, 0
-    keep = ~hidden
-    return dataclasses.replace(scan, points=scan.points[keep], ring=scan.ring[keep], column=scan.column[keep],
-                               return_range=scan.return_range[keep], incidence_deg=scan.incidence_deg[keep],
-                               intensity=scan.intensity[keep]), int(hidden.sum())
+def occlusion_hider(occluders: np.ndarray, lidar: LidarConfig, phase_deg: float, origin: np.ndarray,
+                    metres_per_unit: float, config: OcclusionConfig) -> Hider | None:
+    """The :data:`pcgen.scan.Hider` of one sweep: its returns hidden by ``occluders`` ((K, 3) canonical points of
+    the same sweep, seen from ``origin`` (3,); :mod:`pcgen.occlusion`); None when there are none."""
+    if len(occluders) == 0:
+        return None
+
+    def hider(ring: np.ndarray, column: np.ndarray, return_range: np.ndarray) -> np.ndarray:
+        ranges = footprint_ranges(lidar, phase_deg, origin, ring, column, occluders, config)
+        return occluded_mask(ranges, return_range, metres_per_unit, config)
+
+    return hider
 
 
 def replay_instance(item: ReplayItem, config: ReplayConfig, split: str) -> tuple[pa.Table, dict]:
@@ -315,20 +313,19 @@ def replay_instance(item: ReplayItem, config: ReplayConfig, split: str) -> tuple
     drawn = instance_rng(config.seed, iid, "phase").uniform(0.0, 360.0, len(poses))
     phases = [p.phase_deg if p.phase_deg is not None else float(d) for p, d in zip(item.poses, drawn)]
     rngs = [instance_rng(config.seed, iid, f"noise/{p.sweep_index}") if config.noise else None for p in item.poses]
+    occluding = config.occlusion.active and item.occluders is not None
+    hiders = [occlusion_hider(item.occluders.of_sweep(p.sweep_index), lidar, float(ph), np.asarray(p.origin, np.float64),
+                              mesh.metres_per_unit, config.occlusion) if occluding else None
+              for p, ph in zip(item.poses, phases)]
     caster = make_caster(mesh.vertices, mesh.faces, config.backend)
     scans = scan_sweeps(caster, lidar, [p.origin for p in poses], phases, mesh.metres_per_unit, rngs,
-                        mesh.bounds if config.cull else None)
-    if not any(len(s) for s in scans):
+                        mesh.bounds if config.cull else None, box=mesh.bounds, hiders=hiders)
+    if not any(len(s) + s.hidden for s in scans):
         raise MeshError(f"{item.source}: all {len(scans)} replayed sweeps of {iid} have 0 points: the {lidar.name} "
                         f"sensor never hits the mesh at {mesh.metres_per_unit:g} m per unit")
     occlusion = None
-    if config.occlusion.active and item.occluders is not None:
-        removed = 0
-        for k, (p, ph) in enumerate(zip(item.poses, phases)):
-            scans[k], n = occlude_sweep(scans[k], item.occluders.of_sweep(p.sweep_index), lidar, float(ph),
-                                        np.asarray(p.origin, np.float64), mesh.metres_per_unit, config.occlusion)
-            removed += n
-        occlusion = {"occluder_points": int(len(item.occluders.points)), "removed_returns": removed}
+    if occluding:
+        occlusion = {"occluder_points": int(len(item.occluders.points)), "removed_returns": sum(s.hidden for s in scans)}
     sweeps = [RenderedSweep(p.sweep_index, pose, float(ph), scan)
               for p, pose, ph, scan in zip(item.poses, poses, phases, scans)]
     table = sweeps_to_table(loaded, sweeps, config, split)

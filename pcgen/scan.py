@@ -1,4 +1,8 @@
-"""One LiDAR sweep of a mesh: beams -> (culled) casting -> First Peak Averaging -> noise and drop.
+"""One LiDAR sweep of a mesh: beams -> (culled) casting -> First Peak Averaging -> noise -> occlusion -> drop.
+
+Occlusion (a ``Hider``, for pose replay) and drop remove returns after every return's random numbers are
+drawn; for the parametric drop the order of the two does not matter, the learned drop
+(:mod:`pcgen.lidar.learned_drop`) counts hidden beams as missing neighbours.
 
 Points, ranges and the sensor origin are in the canonical vehicle frame and canonical units; the
 ``metres_per_unit`` factor converts the sensor's metric parameters (max range, noise, FPA gap).
@@ -6,13 +10,19 @@ Points, ranges and the sensor origin are in the canonical vehicle frame and cano
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from pcgen.beams import beam_directions, subray_offsets, visible_window
 from pcgen.lidar import LidarConfig
+from pcgen.lidar.learned_drop import inclination_ranks, ray_features
 from pcgen.raycast import RayCaster
+
+Hider = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""``hider(ring (N,), column (N,), return_range (N,) float32 canonical units) -> (N,) bool``: the returns of a
+sweep that something outside the mesh hides (:mod:`pcgen.occlusion`, for pose replay)."""
 
 __all__ = ["SweepPoints", "scan_sweep", "scan_sweeps", "first_peak_average", "INTENSITY_REF_RANGE_M"]
 
@@ -38,6 +48,8 @@ class SweepPoints:
     """(N,) float32 intensity proxy in (0, 1]: cos(incidence) / (1 + (range_m / 30 m)^2)."""
     rays_cast: int
     """Number of (sub-)rays sent to the caster."""
+    hidden: int = 0
+    """Returns removed because the sweep's hider hid them (and the drop would have kept them)."""
 
     def __len__(self) -> int:
         return len(self.points)
@@ -105,8 +117,18 @@ def scan_sweeps(
     metres_per_unit: float,
     rngs: list[np.random.Generator | None],
     bounds: np.ndarray | None = None,
+    *,
+    box: np.ndarray | None = None,
+    hiders: list[Hider | None] | None = None,
 ) -> list[SweepPoints]:
-    """Several sweeps of one mesh with a single call to the caster (see :func:`scan_sweep`)."""
+    """Several sweeps of one mesh with a single call to the caster (see :func:`scan_sweep`).
+
+    ``box`` (2, 3) is the mesh's bounding box for the learned drop's height feature (default ``bounds``;
+    a sensor with ``[drop.learned]`` needs one of them). ``hiders`` (one per sweep, or None) remove the
+    returns something else hides: after noise, and before the learned drop's neighbour feature is taken
+    (a hidden beam is no neighbour); the random numbers of every return are drawn first, so the returns
+    that are not hidden keep their draws.
+    """
     k = lidar.fpa_subrays
     half_div = 0.5e-3 * lidar.beam_divergence_mrad
     plans, ray_o, ray_d = [], [], []
@@ -121,14 +143,18 @@ def scan_sweeps(
         plans.append((origin, rings, columns, d, sub))
         ray_d.append(sub.reshape(-1, 3))
         ray_o.append(np.broadcast_to(origin, (len(d) * k, 3)))
+    box = bounds if box is None else box
+    if lidar.drop.learned is not None and box is None:
+        raise ValueError(f"sensor {lidar.name}: its learned drop needs the mesh's bounding box (pass box=)")
+    hiders = [None] * len(plans) if hiders is None else hiders
     hits = caster.cast(np.concatenate(ray_o), np.concatenate(ray_d))
     out, start = [], 0
-    for (origin, rings, columns, d, sub), rng in zip(plans, rngs):
+    for (origin, rings, columns, d, sub), rng, hider in zip(plans, rngs, hiders):
         m = len(d)
         t = hits.t[start : start + m * k].reshape(m, k)
         normals = hits.normal[start : start + m * k].reshape(m, k, 3)
         start += m * k
-        out.append(_finish(lidar, origin, rings, columns, d, sub, t, normals, metres_per_unit, rng))
+        out.append(_finish(lidar, origin, rings, columns, d, sub, t, normals, metres_per_unit, rng, box, hider))
     return out
 
 
@@ -143,6 +169,8 @@ def _finish(
     normals: np.ndarray,
     metres_per_unit: float,
     rng: np.random.Generator | None,
+    box: np.ndarray | None = None,
+    hider: Hider | None = None,
 ) -> SweepPoints:
     """Hits of one sweep's M beams (t (M, K), normals (M, K, 3)) -> its returns."""
     # Rows are selected with np.take on index arrays: the same values as boolean indexing, faster.
@@ -168,7 +196,7 @@ def _finish(
                                                                   column, rng_units)
     cos_inc = np.minimum(np.abs(np.einsum("ij,ij->i", beam_dir, normal)), 1.0)
 
-    incidence = None
+    incidence, keep, hidden = None, None, None
     if rng is not None:
         noise = rng.standard_normal(len(points))
         u = rng.random(len(points))
@@ -176,11 +204,26 @@ def _finish(
             unit = (points - origin[None]) / np.maximum(rng_units, 1e-12)[:, None]
             rng_units = np.maximum(rng_units + noise * (lidar.range_noise_m / metres_per_unit), 0.0)
             points = origin[None] + unit * rng_units[:, None]
-        if not lidar.drop.is_off:
-            incidence = np.rad2deg(np.arccos(cos_inc))
-            kept = np.flatnonzero(u < lidar.drop.keep_probability(incidence, rng_units * metres_per_unit, lidar.max_range_m))
-            points, ring, column, rng_units, cos_inc, incidence = _rows(kept, points, ring, column, rng_units, cos_inc,
-                                                                        incidence)
+    if hider is not None and len(points):
+        hidden = np.asarray(hider(ring, column, rng_units.astype(np.float32)), bool)
+    if rng is not None and not lidar.drop.is_off:
+        incidence = np.rad2deg(np.arccos(cos_inc))
+        p = lidar.drop.keep_probability(incidence, rng_units * metres_per_unit, lidar.max_range_m)
+        if lidar.drop.learned is not None:
+            visible = np.ones(len(points), bool) if hidden is None else ~hidden
+            features = ray_features(inclination_ranks(lidar.inclinations_deg)[ring], column, lidar.columns,
+                                    lidar.inclinations_deg, ring, rng_units * metres_per_unit, cos_inc, points[:, 2],
+                                    (box[0][2], box[1][2]), visible)
+            p = p * lidar.drop.learned.keep_probability(features)
+        keep = u < p
+    hidden_count = 0
+    if hidden is not None and hidden.any():
+        hidden_count = int(np.count_nonzero(hidden if keep is None else hidden & keep))
+        keep = ~hidden if keep is None else keep & ~hidden
+    if keep is not None:
+        points, ring, column, rng_units, cos_inc = _rows(np.flatnonzero(keep), points, ring, column, rng_units, cos_inc)
+        if incidence is not None:
+            incidence = np.take(incidence, np.flatnonzero(keep))
     range_m = rng_units * metres_per_unit
     intensity = cos_inc / (1.0 + (range_m / INTENSITY_REF_RANGE_M) ** 2)
     return SweepPoints(
@@ -191,6 +234,7 @@ def _finish(
         incidence_deg=(np.rad2deg(np.arccos(cos_inc)) if incidence is None else incidence).astype(np.float32),
         intensity=intensity.astype(np.float32),
         rays_cast=m * k,
+        hidden=hidden_count,
     )
 
 

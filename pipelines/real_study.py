@@ -19,11 +19,6 @@ import re
 from pathlib import Path
 from typing import Any
 
-from data_manifests import write_bytes_atomic
-from pipelines.context import RunContext, StageError
-from pipelines.presets import PipelineConfig
-from pipelines.real import REAL_CSV, run_real
-
 __all__ = ["DEFAULT_VARIANTS", "parse_variant", "run_real_study", "study_markdown"]
 
 log = logging.getLogger(__name__)
@@ -52,6 +47,11 @@ def run_real_study(out: Path, variants: tuple[str, ...] = DEFAULT_VARIANTS) -> l
         StageError: ``out`` is no finished run with ``--real``.
         ValueError: a malformed variant name.
     """
+    from data_manifests import write_bytes_atomic  # here: the command line reads DEFAULT_VARIANTS at start-up
+    from pipelines.context import RunContext, StageError
+    from pipelines.presets import PipelineConfig
+    from pipelines.real import REAL_CSV, run_real
+
     parsed = {v: parse_variant(v) for v in variants}
     try:
         config = PipelineConfig.from_dict(json.loads((out / "pipeline.json").read_text()))

@@ -149,6 +149,7 @@ FIELDS: dict[tuple[str, str, str], Field] = {
         ("fit-sensor", "passes"): Field(FitSensorConfig, "passes"),
         ("fit-sensor", "alpha"): Field(FitSensorConfig, "alpha_per_m"),
         ("fit-sensor", "occlusion"): Field(FitSensorConfig, "occlusion"),
+        ("fit-sensor", "learned_drop"): Field(FitSensorConfig, "learned_drop"),
     }.items()
 } | {
     ("mvdeepsdf", *key): value
@@ -344,6 +345,12 @@ def test_help_numbers_match_the_configs():
 
 # -- the render back end: one list, in pcgen.raycast ---------------------------------------------------------
 def test_render_backends():
+    from pcgen.raycast import casters
+    from pcgen.raycast.backends import BACKEND_NAMES
+
+    # The names the command line reads at start-up (pcgen.raycast.backends, no numpy) are the casters' keys.
+    assert tuple(BACKENDS) == BACKEND_NAMES and BACKENDS is casters.BACKENDS
+    assert (casters.RENDER_BACKENDS, casters.TEST_ONLY_BACKENDS) == (RENDER_BACKENDS, TEST_ONLY_BACKENDS)
     assert RENDER_BACKENDS == tuple(b for b in BACKENDS if b not in TEST_ONLY_BACKENDS)
     assert config_default(RenderConfig, "backend") == config_default(make_caster, "backend") == RENDER_BACKENDS[0] == next(iter(BACKENDS))
     assert set(TEST_ONLY_BACKENDS) <= set(BACKENDS) and "reference" in TEST_ONLY_BACKENDS

@@ -73,6 +73,8 @@ def test_fit_sensor_recovers_known_drop_rates(tmp_path):
     assert "held out" in text
     report = json.loads(out.with_suffix(".json").read_text())
     fitted = report["fitted"]
+    assert report["learned_drop"]["mode"] == "auto" and report["learned_drop"]["adopted"] is False  # the truth is parametric
+    assert fitted["learned"] is None and report["parametric"] == report["after"]
     for name, want in TRUTH.items():
         assert abs(fitted[name] - want) <= TOLERANCE[name], (name, fitted[name], want, report["passes"])
     assert fitted["columns"] == 1000 and report["columns"]["measured_step_deg"] == pytest.approx(0.36, abs=0.01)

@@ -21,13 +21,19 @@ def test_presets_have_the_documented_numbers():
     assert np.allclose(lower, lower[0], atol=1e-3) and lower[0] == pytest.approx(0.51, abs=0.01)
     assert kitti.inclinations_deg[0] == pytest.approx(2.0) and kitti.inclinations_deg[-1] == pytest.approx(-24.8)
     assert np.allclose(-np.diff(vdc.inclinations_deg), 0.2) and vdc.range_noise_m == 0.0
-    assert len({load_preset(n).config_hash() for n in PRESET_NAMES}) == len(PRESET_NAMES) == 4
+    assert len({load_preset(n).config_hash() for n in PRESET_NAMES}) == len(PRESET_NAMES) == 5
     # kitti_fitted (pcgen fit-sensor on the shared KITTI tracking sequence, with occlusion): kitti's beams,
     # the real sensor's 2000 columns (0.18 deg, measured on the scans), a mild drop and 1 cm range noise.
     fitted = load_preset("kitti_fitted")
     assert fitted.inclinations_deg == kitti.inclinations_deg and fitted.max_range_m == kitti.max_range_m
     assert fitted.columns == 2000 and fitted.range_noise_m == pytest.approx(0.01)
-    assert not fitted.drop.is_off and fitted.drop.base_rate < 0.2
+    assert not fitted.drop.is_off and fitted.drop.base_rate < 0.2 and fitted.drop.learned is None
+    # kitti_learned (the same fit with its learned per-ray drop, 2026-12-21): the same beams, columns and noise,
+    # the parametric drop off, a logistic model that drops roofs and isolated returns
+    learned = load_preset("kitti_learned")
+    assert learned.inclinations_deg == kitti.inclinations_deg and learned.columns == 2000 and learned.range_noise_m == fitted.range_noise_m
+    assert learned.drop.base_rate == learned.drop.grazing_rate == learned.drop.far_rate == 0.0 and learned.drop.learned is not None
+    assert learned.drop.learned.height_fraction < 0 < learned.drop.learned.neighbour_fraction
 
 
 def test_no_noise_variant_differs_in_hash():

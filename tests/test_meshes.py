@@ -149,3 +149,17 @@ def test_mesh_source_variables(tmp_path, monkeypatch):
     monkeypatch.delenv("MY_DATA")
     with pytest.raises(MeshError, match="MY_DATA is not set"):
         resolve_meshes("$MY_DATA/cars")
+
+
+def test_face_areas_match_the_reference():
+    """The per-axis face areas and longest edges equal np.cross / einsum on rows (to 1e-12: the sums may be
+    ordered differently), degenerate faces included."""
+    from pcgen.meshes.checks import face_areas, face_areas_reference
+
+    rng = np.random.default_rng(4)
+    v = rng.normal(size=(500, 3))
+    f = rng.integers(0, 500, size=(2000, 3))
+    f[:10, 1] = f[:10, 0]  # repeated vertices: zero area
+    for got, want in zip(face_areas(v, f), face_areas_reference(v, f)):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    assert (face_areas(v, f)[0][:10] == 0).all()

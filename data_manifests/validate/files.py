@@ -51,7 +51,7 @@ def _check_metadata(pf: pq.ParquetFile, manifest: Manifest, kind: ShardKind, inf
 def _check_keys(inst_arr: pa.Array, info: ShardInfo, c: _Collector) -> np.ndarray:
     """Compare a shard's distinct instance ids with the manifest; return them per row (object array)."""
     rel = info.path
-    inst = np.asarray(inst_arr.to_numpy(zero_copy_only=False), dtype=object)
+    inst = np.asarray(inst_arr.to_pylist(), dtype=object)  # to_numpy(zero_copy_only=False) would import pandas for strings
     c.ran("shard.keys")
     problem = keys_problem([str(k) for k in pc.unique(inst_arr).to_pylist()], info)
     if problem is not None:

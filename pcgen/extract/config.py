@@ -1,19 +1,28 @@
-"""The resolved configuration of an extraction: everything that decides its output."""
+"""The resolved configuration of an extraction: everything that decides its output.
+
+Without numpy: the command line reads its defaults from here at start-up. The constants of the outlier
+removal (:mod:`.outliers`) and the occluder window (:mod:`.occluders`) are stated here and re-exported there.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
 
-from pcgen.extract.occluders import WINDOW_MARGIN_DEG
-from pcgen.extract.outliers import SOR_K, SOR_STD_RATIO
-
-__all__ = ["FORMATS", "TRACK_FORMATS", "ExtractConfig"]
+__all__ = ["FORMATS", "TRACK_FORMATS", "DEFAULT_SPLIT", "SOR_K", "SOR_STD_RATIO", "WINDOW_MARGIN_DEG", "ExtractConfig"]
 
 FORMATS = ("kitti-tracking", "kitti-object", "tracks")
 """Input formats ``pcgen extract`` reads."""
 TRACK_FORMATS = ("kitti-tracking", "tracks")
 """Formats with tracks over several frames (``kitti-object`` has one frame per vehicle)."""
+DEFAULT_SPLIT = "test"
+"""Split name of every extracted vehicle unless the job is given another (``pcgen extract --split``)."""
+SOR_K = 20
+"""Neighbours per point of the statistical outlier removal (docs/method.md section 6)."""
+SOR_STD_RATIO = 2.0
+"""Standard deviations above the mean neighbour distance beyond which a point is an outlier."""
+WINDOW_MARGIN_DEG = 1.0
+"""Default widening of the box's angular window of the occluders, degrees."""
 
 
 @dataclass(frozen=True)

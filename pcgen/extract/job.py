@@ -47,7 +47,7 @@ from data_manifests import SWEEPS, Manifest
 from data_manifests.jobs import InstanceJob, JobOptions, JobSummary, run_instance_job, sum_int_column, summary_total
 from data_manifests.storage import Location
 from pcgen.extract.clouds import read_point_cloud
-from pcgen.extract.config import ExtractConfig
+from pcgen.extract.config import DEFAULT_SPLIT, ExtractConfig
 from pcgen.extract.crop import canonical_sensor_pose, crop_box
 from pcgen.extract.items import ExtractError, LayoutError, TrackItem, where
 from pcgen.extract.occluders import select_occluders
@@ -55,6 +55,7 @@ from pcgen.extract.outliers import outlier_mask
 from pcgen.extract.plan import ExtractPlan
 from pcgen.extract.sweeps import RealSweep, real_sweeps_table
 from pcgen.job import pcgen_job
+from pcgen.job_defaults import EXTRACT_JOB
 from pcgen.occlusion import OCCLUDERS_DIR, occluders_bytes
 
 __all__ = ["GROUND_TRUTH_DIR", "WORLD_POSES_DIR", "OCCLUDERS_DIR", "ExtractPayload", "ExtractSummary", "extract_track", "extract_dataset"]
@@ -256,11 +257,11 @@ def extract_dataset(
     *,
     workers: int = 1,
     executor: Any = None,
-    split: str = "test",
-    max_rows: int = 1200,
+    split: str = DEFAULT_SPLIT,
+    max_rows: int = EXTRACT_JOB.max_rows,
     max_bytes: int = 128 * 2**20,
-    shard_instances: int | None = None,
-    overwrite: bool = False,
+    shard_instances: int | None = EXTRACT_JOB.shard_instances,
+    overwrite: bool = EXTRACT_JOB.overwrite,
     on_progress: Callable[[int, int, str], None] | None = None,
 ) -> ExtractSummary:
     """Extract every vehicle of ``plan`` into sweep shards under ``out_dir``; resumes an interrupted run.

@@ -26,13 +26,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcgen.extract.config import WINDOW_MARGIN_DEG  # stated beside ExtractConfig (numpy-free); re-exported
 from pcgen.extract.crop import points_in_box
 from pcgen.extract.geometry import transform_points
 
 __all__ = ["WINDOW_MARGIN_DEG", "AngularWindow", "box_window", "select_occluders"]
-
-WINDOW_MARGIN_DEG = 1.0
-"""Default widening of the box's angular window, degrees."""
 
 
 @dataclass(frozen=True)

@@ -12,12 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SOR_K", "SOR_STD_RATIO", "outlier_mask", "outlier_mask_reference", "remove_outliers"]
+from pcgen.extract.config import SOR_K, SOR_STD_RATIO  # stated beside ExtractConfig (numpy-free); re-exported
 
-SOR_K = 20
-"""Neighbours per point (docs/method.md section 6)."""
-SOR_STD_RATIO = 2.0
-"""Standard deviations above the mean neighbour distance beyond which a point is an outlier."""
+__all__ = ["SOR_K", "SOR_STD_RATIO", "outlier_mask", "outlier_mask_reference", "remove_outliers"]
 
 
 def _check(points: np.ndarray, k: int) -> tuple[np.ndarray, int]:

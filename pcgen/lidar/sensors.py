@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from pcgen.lidar.learned_drop import FEATURES, LearnedDrop
+
 __all__ = [
     "DropModel",
     "LidarConfig",
@@ -37,11 +39,12 @@ class SensorConfigError(ValueError):
 
 @dataclass(frozen=True)
 class DropModel:
-    """Parametric ray-drop model (stand-in for PCGen's learned raydrop MLP).
+    """Ray-drop model: parametric rates, optionally times a learned per-ray model.
 
     A return is kept with probability (1 - base)(1 - grazing)(1 - far) where grazing grows
     quadratically from 0 at ``grazing_start_deg`` to ``grazing_rate`` at 90 deg incidence and far
-    grows quadratically from 0 at range 0 to ``far_rate`` at the max range.
+    grows quadratically from 0 at range 0 to ``far_rate`` at the max range; with ``learned``, times
+    that model's keep probability (:mod:`pcgen.lidar.learned_drop`, fitted by ``pcgen fit-sensor``).
     """
 
     base_rate: float = 0.0
@@ -52,6 +55,8 @@ class DropModel:
     """Drop probability at 90 deg incidence."""
     far_rate: float = 0.0
     """Drop probability at the max range."""
+    learned: LearnedDrop | None = None
+    """The learned per-ray keep model (``[drop.learned]``), or None."""
 
     def keep_probability(self, incidence_deg: np.ndarray, range_m: np.ndarray, max_range_m: float) -> np.ndarray:
         """(N,) probability that each return is recorded."""
@@ -62,7 +67,7 @@ class DropModel:
 
     @property
     def is_off(self) -> bool:
-        return self.base_rate == 0.0 and self.grazing_rate == 0.0 and self.far_rate == 0.0
+        return self.base_rate == 0.0 and self.grazing_rate == 0.0 and self.far_rate == 0.0 and self.learned is None
 
 
 @dataclass(frozen=True)
@@ -107,6 +112,8 @@ class LidarConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["inclinations_deg"] = list(self.inclinations_deg)
+        if self.drop.learned is None:
+            del d["drop"]["learned"]  # sensors without one keep the config hash they always had
         return d
 
     def config_hash(self) -> str:
@@ -126,6 +133,7 @@ _TOP_KEYS = {
     "inclination_range", "drop",
 }
 _DROP_KEYS = {f.name for f in dataclasses.fields(DropModel)}
+_LEARNED_KEYS = {f.name for f in dataclasses.fields(LearnedDrop)}
 _RANGE_KEYS = {"top_deg", "bottom_deg", "beams"}
 
 
@@ -150,6 +158,21 @@ def _check_keys(src: str, where: str, data: dict, allowed: set[str]) -> None:
         raise SensorConfigError(
             f"{src}: unknown field(s) {unknown} in {where}; allowed: {sorted(allowed)}"
         )
+
+
+def _learned(src: str, data: Any) -> LearnedDrop | None:
+    """``[drop.learned]``: the bias and one weight per feature, all required (a missing weight is an error,
+    not a silent 0)."""
+    if data is None:
+        return None
+    if not isinstance(data, dict):
+        raise SensorConfigError(f"{src}: field 'drop.learned': expected a table with bias and {', '.join(FEATURES)}")
+    _check_keys(src, "[drop.learned]", data, _LEARNED_KEYS)
+    missing = [k for k in ("bias", *FEATURES) if k not in data]
+    if missing:
+        raise SensorConfigError(f"{src}: [drop.learned] is missing {missing}; give the bias and a weight for each of "
+                                f"{', '.join(FEATURES)} (0 for a feature not used)")
+    return LearnedDrop(**{k: _number(src, f"drop.learned.{k}", data[k]) for k in ("bias", *FEATURES)})
 
 
 def lidar_from_dict(data: dict[str, Any], src: str = "<dict>", default_name: str = "custom") -> LidarConfig:
@@ -201,6 +224,7 @@ def lidar_from_dict(data: dict[str, Any], src: str = "<dict>", default_name: str
         grazing_start_deg=_number(src, "drop.grazing_start_deg", drop_data.get("grazing_start_deg", 90.0), lo=0.0, hi=90.0),
         grazing_rate=_number(src, "drop.grazing_rate", drop_data.get("grazing_rate", 0.0), lo=0.0, hi=1.0),
         far_rate=_number(src, "drop.far_rate", drop_data.get("far_rate", 0.0), lo=0.0, hi=1.0),
+        learned=_learned(src, drop_data.get("learned")),
     )
     kind = data.get("kind", "lidar")
     if kind not in ("lidar", "vdc"):
@@ -223,7 +247,7 @@ def lidar_from_dict(data: dict[str, Any], src: str = "<dict>", default_name: str
     )
 
 
-PRESET_NAMES = ("waymo", "kitti", "kitti_fitted", "vdc")
+PRESET_NAMES = ("waymo", "kitti", "kitti_fitted", "kitti_learned", "vdc")
 
 
 def load_preset(name: str) -> LidarConfig:

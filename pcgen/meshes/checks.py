@@ -54,6 +54,7 @@ __all__ = [
     "NEEDLE_WIDTH",
     "drop_unreferenced",
     "face_areas",
+    "face_areas_reference",
     "mesh_problem",
     "prepare_mesh",
 ]
@@ -87,9 +88,30 @@ def drop_unreferenced(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
 
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(F,) triangle areas and (F,) squared longest edge lengths (float64)."""
+    """(F,) triangle areas and (F,) squared longest edge lengths (float64).
+
+    Coordinates are gathered per axis from contiguous (3, V) rows and the cross product written out
+    per component: the arithmetic of :func:`face_areas_reference` (``np.cross`` computes the same
+    products), three times faster on a 22k-face car (tests/test_meshes.py checks them equal)."""
+    v = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64).T)  # (3, V)
+    f = np.ascontiguousarray(np.asarray(faces).T)  # (3, F)
+    a, b, c = (np.take(v, f[i], axis=1) for i in range(3))  # (3, F) each
+    ab, ac, bc = b - a, c - a, c - b
+    nx = ab[1] * ac[2] - ab[2] * ac[1]
+    ny = ab[2] * ac[0] - ab[0] * ac[2]
+    nz = ab[0] * ac[1] - ab[1] * ac[0]
+    area = 0.5 * np.sqrt(nx * nx + ny * ny + nz * nz)
+
+    def sq(e: np.ndarray) -> np.ndarray:
+        return e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
+
+    return area, np.maximum(np.maximum(sq(ab), sq(ac)), sq(bc))
+
+
+def face_areas_reference(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`face_areas` with ``np.cross`` and ``einsum`` on (F, 3) rows (for tests)."""
     v = np.asarray(vertices, dtype=np.float64)
-    a, b, c = (np.take(v, faces[:, i], axis=0) for i in range(3))  # v[faces[:, i]], faster
+    a, b, c = (v[faces[:, i]] for i in range(3))
     ab, ac, bc = b - a, c - a, c - b
     n = np.cross(ab, ac)
     area = 0.5 * np.sqrt(np.einsum("ij,ij->i", n, n))

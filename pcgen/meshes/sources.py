@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pcgen.mesh_units import DEFAULT_UNITS, REAL_LENGTH_M, UNITS  # UNITS re-exported; numpy-free, for the command line
 from pcgen.meshes.bounds import axis_extents
 from pcgen.meshes.checks import prepare_mesh
 from pcgen.meshes.normalize import CANONICAL_AXES, SHAPENET_AXES, AxisConvention, NormalizedMesh, normalize_mesh
@@ -37,8 +38,6 @@ log = logging.getLogger(__name__)
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 _PROCEDURAL = re.compile(r"^procedural:(\d+)(?::(\d+))?$")
 _SHAPENET_FILE = Path("models") / "model_normalized.obj"
-UNITS = {"m": 1.0, "metres": 1.0, "cm": 0.01, "mm": 0.001}
-"""``--units`` names and their length in metres: the file is at real size in that unit."""
 
 
 class MeshError(ValueError):
@@ -73,7 +72,7 @@ class LoadedMesh:
 
 
 def resolve_meshes(
-    spec: str, axes: AxisConvention | None = None, real_length_m: float = 4.5, units: str | None = None
+    spec: str, axes: AxisConvention | None = None, real_length_m: float = REAL_LENGTH_M, units: str | None = DEFAULT_UNITS
 ) -> list[MeshItem]:
     """Resolve a ``--meshes`` argument into items sorted by instance id (procedural: by index).
 

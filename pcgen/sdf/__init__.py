@@ -1,5 +1,6 @@
 """DeepSDF-style SDF training samples of normalised meshes (``pcgen sdf``); no torch.
 
+- :mod:`.config` -- :class:`SdfConfig` and its parts (no numpy: the command line's defaults).
 - :mod:`.sampling` -- where the query points are drawn (near-surface Gaussian + uniform cube).
 - :mod:`.distance` -- unsigned distance to the triangles (libigl exact, open3d float32, reference).
 - :mod:`.orient` -- consistent, outward face orientation on non-watertight meshes.
@@ -9,13 +10,25 @@
 - :mod:`.job` -- the batch job over many meshes (:func:`sdf_dataset`).
 """
 
-from pcgen.sdf.distance import DISTANCE_BACKENDS, point_triangle_distance_reference, unsigned_distance
-from pcgen.sdf.job import INSIDE_FRACTION_RANGE, SdfSummary, sdf_dataset
-from pcgen.sdf.orient import OrientConfig, OrientedMesh, clean_mesh, orient_outward
-from pcgen.sdf.samples import SdfConfig, SdfSamples, compute_sdf_samples, sdf_bound, sdf_to_table
-from pcgen.sdf.sampling import SampleCounts, SamplePoints, SamplingConfig, deepsdf_unit, sample_points, sample_surface, split_counts
-from pcgen.sdf.sign_check import SignCheck, SignCheckConfig, check_signs, voxel_inside
-from pcgen.sdf.sign import SIGN_METHODS, inside_mask, winding_number_reference, winding_numbers
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from data_manifests.lazy import resolve_lazy
+
+# The names are re-exported lazily (PEP 562): ``pcgen.sdf.config`` (the command line reads its
+# defaults at start-up) loads no numpy; the other modules load with the first name that needs them.
+_EXPORTS: dict[str, tuple[str, ...]] = {
+    "config": ("DISTANCE_BACKENDS", "SIGN_METHODS", "OrientConfig", "SamplingConfig", "SdfConfig", "SignCheckConfig"),
+    "distance": ("point_triangle_distance_reference", "unsigned_distance"),
+    "job": ("INSIDE_FRACTION_RANGE", "SdfSummary", "sdf_dataset"),
+    "orient": ("OrientedMesh", "clean_mesh", "orient_outward"),
+    "samples": ("SdfSamples", "compute_sdf_samples", "sdf_bound", "sdf_to_table"),
+    "sampling": ("SampleCounts", "SamplePoints", "deepsdf_unit", "sample_points", "sample_surface", "split_counts"),
+    "sign_check": ("SignCheck", "check_signs", "voxel_inside"),
+    "sign": ("inside_mask", "winding_number_reference", "winding_numbers"),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 
 __all__ = [
     "DISTANCE_BACKENDS",
@@ -49,3 +62,22 @@ __all__ = [
     "SdfSummary",
     "sdf_dataset",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    return resolve_lazy(__name__, name, _MODULE_OF, globals())
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_MODULE_OF, *_EXPORTS})
+
+
+if TYPE_CHECKING:  # what type checkers and IDEs see; at run time __getattr__ imports on first use
+    from pcgen.sdf.config import DISTANCE_BACKENDS, SIGN_METHODS, OrientConfig, SamplingConfig, SdfConfig, SignCheckConfig
+    from pcgen.sdf.distance import point_triangle_distance_reference, unsigned_distance
+    from pcgen.sdf.job import INSIDE_FRACTION_RANGE, SdfSummary, sdf_dataset
+    from pcgen.sdf.orient import OrientedMesh, clean_mesh, orient_outward
+    from pcgen.sdf.samples import SdfSamples, compute_sdf_samples, sdf_bound, sdf_to_table
+    from pcgen.sdf.sampling import SampleCounts, SamplePoints, deepsdf_unit, sample_points, sample_surface, split_counts
+    from pcgen.sdf.sign import inside_mask, winding_number_reference, winding_numbers
+    from pcgen.sdf.sign_check import SignCheck, check_signs, voxel_inside

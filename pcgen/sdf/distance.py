@@ -15,10 +15,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from pcgen.sdf.config import DISTANCE_BACKENDS  # re-exported: numpy-free, for the command line
+
 __all__ = ["DISTANCE_BACKENDS", "unsigned_distance", "closest_point_on_triangles", "point_triangle_distance_reference"]
 
-DISTANCE_BACKENDS = ("igl", "open3d")
-"""Names accepted by :func:`unsigned_distance`."""
 
 
 def _require_igl():

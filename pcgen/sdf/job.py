@@ -20,6 +20,7 @@ from data_manifests.executor import ExecutorConfig
 from data_manifests.jobs import InstanceJob, JobOptions, JobSummary, run_instance_job, sum_int_column, summary_total
 from data_manifests.storage import Location, open_storage
 from pcgen.job import pcgen_job, source_record
+from pcgen.job_defaults import SDF_JOB
 from pcgen.meshes.sources import MeshError, MeshItem, load_mesh
 from pcgen.sdf.samples import SdfConfig, compute_sdf_samples, sdf_bound, sdf_to_table
 from pcgen.sdf.sign_check import check_signs
@@ -30,8 +31,8 @@ INSIDE_FRACTION_RANGE = (0.02, 0.8)
 """Plausible share of negative samples per mesh; outside it the validator warns (a sign failure
 makes it 0 or close to 1). Procedural cars measure about 0.43-0.46 with the default sampling."""
 
-DEFAULT_MAX_ROWS = 64
-"""Meshes per shard (about 4 MB each at 250k samples; ``max_bytes`` usually closes a shard first)."""
+DEFAULT_MAX_ROWS = SDF_JOB.max_rows
+"""Meshes per shard (:data:`pcgen.job_defaults.SDF_JOB`)."""
 
 
 class SdfSummary(JobSummary):
@@ -108,10 +109,10 @@ def sdf_dataset(
     workers: int = 1,
     executor: ExecutorConfig | None = None,
     splits: dict[str, str] | None = None,
-    max_rows: int = DEFAULT_MAX_ROWS,
+    max_rows: int = SDF_JOB.max_rows,
     max_bytes: int = 128 * 2**20,
-    shard_instances: int | None = None,
-    overwrite: bool = False,
+    shard_instances: int | None = SDF_JOB.shard_instances,
+    overwrite: bool = SDF_JOB.overwrite,
     on_progress: Callable[[int, int, str], None] | None = None,
 ) -> SdfSummary:
     """Write SDF samples of ``items`` as shards under ``out_dir``; resumes an interrupted run.

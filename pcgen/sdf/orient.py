@@ -27,24 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcgen.sdf.config import OrientConfig  # re-exported: numpy-free, for the command line
+
 __all__ = ["OrientConfig", "OrientedMesh", "clean_mesh", "fibonacci_directions", "orient_outward"]
-
-
-@dataclass(frozen=True)
-class OrientConfig:
-    """How patch orientation is decided."""
-
-    directions: int = 64
-    """View directions of the visibility vote (a Fibonacci sphere)."""
-    grid: int = 96
-    """Rays per side of each direction's square orthographic grid (covers the bounding sphere)."""
-
-    def __post_init__(self) -> None:
-        if self.directions < 6 or self.grid < 8:
-            raise ValueError(f"need directions >= 6 and grid >= 8, got {self.directions}, {self.grid}")
-
-    def to_dict(self) -> dict:
-        return {"directions": self.directions, "grid": self.grid}
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ float32-rounded points that are stored, so a row is self-consistent to float32 p
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
@@ -17,48 +17,14 @@ import pyarrow as pa
 from data_manifests import SDF_SAMPLES
 from pcgen.meshes.normalize import NormalizedMesh
 from pcgen.meshes.sources import LoadedMesh
-from pcgen.sdf.distance import DISTANCE_BACKENDS, unsigned_distance
-from pcgen.sdf.orient import OrientConfig, orient_outward
+from pcgen.sdf.config import SdfConfig  # re-exported: numpy-free, for the command line
+from pcgen.sdf.distance import unsigned_distance
+from pcgen.sdf.orient import orient_outward
 from pcgen.sdf.sampling import SampleCounts, SamplingConfig, sample_points
-from pcgen.sdf.sign import SIGN_METHODS, inside_mask
-from pcgen.sdf.sign_check import SignCheckConfig
+from pcgen.sdf.sign import inside_mask
 from pcgen.seeding import instance_rng
 
 __all__ = ["SdfConfig", "SdfSamples", "compute_sdf_samples", "sdf_to_table", "sdf_bound"]
-
-
-@dataclass(frozen=True)
-class SdfConfig:
-    """Everything that decides the content of an SDF data set."""
-
-    sampling: SamplingConfig = field(default_factory=SamplingConfig)
-    """Where the query points are drawn."""
-    sign: str = "winding"
-    """Sign method: ``winding`` (robust, any mesh) or ``parity`` (watertight meshes only)."""
-    distance: str = "igl"
-    """Unsigned-distance back end: ``igl`` (exact float64) or ``open3d`` (float32, faster)."""
-    orient: OrientConfig = field(default_factory=OrientConfig)
-    """Orientation repair before the winding number (``winding`` only)."""
-    seed: int = 0
-    """Global seed; each instance's samples depend on (seed, instance id) alone."""
-    sign_check: SignCheckConfig | None = None
-    """Independent flood-fill check of the signs (:mod:`pcgen.sdf.sign_check`); a mesh that fails it
-    is recorded as a failure with the reason. None: no check."""
-
-    def __post_init__(self) -> None:
-        if self.sign not in SIGN_METHODS:
-            raise ValueError(f"sign {self.sign!r}: choose one of {', '.join(SIGN_METHODS)}")
-        if self.distance not in DISTANCE_BACKENDS:
-            raise ValueError(f"distance {self.distance!r}: choose one of {', '.join(DISTANCE_BACKENDS)}")
-
-    def to_dict(self) -> dict:
-        """JSON-ready resolved config, saved in the manifest (its hash guards resume)."""
-        d = {"sampling": self.sampling.to_dict(), "sign": self.sign, "distance": self.distance, "seed": self.seed}
-        if self.sign == "winding":
-            d["orient"] = self.orient.to_dict()
-        if self.sign_check is not None:  # absent when off, so earlier manifests keep their hash
-            d["sign_check"] = self.sign_check.to_dict()
-        return d
 
 
 @dataclass(frozen=True)

@@ -30,44 +30,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from data_manifests.config_fields import config_to_dict
+from pcgen.sdf.config import SamplingConfig  # re-exported: numpy-free, for the command line
 
 __all__ = ["SamplingConfig", "SampleCounts", "SamplePoints", "split_counts", "deepsdf_unit", "sample_surface", "sample_points"]
 
 _MAX_REDRAWS = 64
-
-
-@dataclass(frozen=True)
-class SamplingConfig:
-    """How the SDF query points of one mesh are drawn."""
-
-    num_samples: int = 250_000
-    """Samples per mesh (DeepSDF's reference: about 500k)."""
-    near_fraction: float = 0.94
-    """Share of samples near the surface (DeepSDF: 47/50); the rest is uniform in the cube."""
-    variances: tuple[float, float] = (0.005, 0.0005)
-    """Variances of the Gaussian noise on surface points, in DeepSDF's unit-sphere units; half of the near samples each."""
-    unit_sphere_buffer: float = 1.03
-    """DeepSDF's normalisation buffer: its unit sphere's radius is this times the farthest vertex distance."""
-    bound: float = 1.05
-    """Half-size of the cube [-bound, bound]^3 (canonical units) holding every sample."""
-
-    def __post_init__(self) -> None:
-        if self.num_samples < 1:
-            raise ValueError(f"num_samples must be >= 1, got {self.num_samples}")
-        if not 0.0 <= self.near_fraction <= 1.0:
-            raise ValueError(f"near_fraction must be in [0, 1], got {self.near_fraction}")
-        if len(self.variances) != 2 or not all(v > 0 for v in self.variances):
-            raise ValueError(f"variances must be two positive numbers, got {self.variances}")
-        if not self.bound >= 1.0:
-            raise ValueError(f"bound must be >= 1 (the canonical mesh fills [-1, 1]), got {self.bound}")
-        if not self.unit_sphere_buffer > 0:
-            raise ValueError(f"unit_sphere_buffer must be positive, got {self.unit_sphere_buffer}")
-        object.__setattr__(self, "variances", tuple(float(v) for v in self.variances))
-
-    def to_dict(self) -> dict:
-        """JSON-ready form (saved in the manifest)."""
-        return config_to_dict(self, tuple_fields=("variances",))
 
 
 @dataclass(frozen=True)

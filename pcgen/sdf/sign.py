@@ -25,12 +25,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from pcgen.sdf.config import SIGN_METHODS  # re-exported: numpy-free, for the command line
 from pcgen.sdf.orient import OrientConfig, OrientedMesh, orient_outward
 
 __all__ = ["SIGN_METHODS", "inside_mask", "winding_numbers", "winding_number_reference"]
 
-SIGN_METHODS = ("winding", "parity")
-"""Names accepted by :func:`inside_mask`."""
 
 
 def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:

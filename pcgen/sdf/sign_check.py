@@ -16,40 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pcgen.sdf.config import SIGN_CHECK_GRID_HALF as _GRID_HALF
+from pcgen.sdf.config import SignCheckConfig  # re-exported: numpy-free, for the command line
+
 __all__ = ["SignCheckConfig", "SignCheck", "voxel_inside", "check_signs"]
-
-_GRID_HALF = 1.05
-"""Half-width of the voxel grid, canonical units: the SDF sampling cube."""
-
-
-@dataclass(frozen=True)
-class SignCheckConfig:
-    """How the flood-fill check is run and when a mesh fails it."""
-
-    resolution: int = 128
-    """Voxels along each axis of [-1.05, 1.05]^3."""
-    close_voxels: int = 4
-    """Dilation of the surface shell, voxels: closes gaps up to about twice this wide (8 voxels,
-    0.13 canonical units at 128: the seams of the ApolloCar3D meshes; 2 leaves 8 of 79 leaking)."""
-    max_disagreement: float = 0.01
-    """Largest share of compared samples whose signs may differ before the mesh is refused."""
-
-    def __post_init__(self) -> None:
-        if self.resolution < 8:
-            raise ValueError(f"sign check resolution must be >= 8, got {self.resolution}")
-        if self.close_voxels < 0:
-            raise ValueError(f"sign check close_voxels must be >= 0, got {self.close_voxels}")
-        if not 0.0 <= self.max_disagreement <= 1.0:
-            raise ValueError(f"sign check max_disagreement must be in [0, 1], got {self.max_disagreement}")
-
-    @property
-    def voxel(self) -> float:
-        """Edge length of one voxel, canonical units."""
-        return 2.0 * _GRID_HALF / self.resolution
-
-    def to_dict(self) -> dict:
-        return {"resolution": self.resolution, "close_voxels": self.close_voxels, "max_disagreement": self.max_disagreement}
-
 
 @dataclass(frozen=True)
 class SignCheck:
