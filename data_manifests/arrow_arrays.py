@@ -12,7 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
-__all__ = ["numeric_array", "full_array", "string_array", "bool_array", "list_array", "fixed_size_list_array", "integer_sum"]
+__all__ = ["numeric_array", "full_array", "string_array", "bool_array", "list_array", "fixed_size_list_array", "integer_sum",
+           "to_numpy"]
 
 
 def numeric_array(values: np.ndarray, type: pa.DataType) -> pa.Array:
@@ -61,7 +62,57 @@ def integer_sum(column: pa.Array | pa.ChunkedArray) -> int:
             raise ValueError(f"integer_sum needs integers without nulls, got {chunk.type} with {chunk.null_count} nulls")
         if len(chunk) == 0:
             continue
-        dtype = np.dtype(chunk.type.to_pandas_dtype())
+        dtype = np.dtype(_NUMPY_TYPES[chunk.type])
         values = np.frombuffer(chunk.buffers()[1], dtype=dtype, count=len(chunk), offset=chunk.offset * dtype.itemsize)
         total += int(values.sum(dtype=np.int64 if dtype.kind == "i" else np.uint64))
     return total
+
+
+_NUMPY_TYPES = {pa.int8(): np.int8, pa.int16(): np.int16, pa.int32(): np.int32, pa.int64(): np.int64,
+                pa.uint8(): np.uint8, pa.uint16(): np.uint16, pa.uint32(): np.uint32, pa.uint64(): np.uint64,
+                pa.float32(): np.float32, pa.float64(): np.float64}
+"""numpy dtype of each fixed-width Arrow number type (``DataType.to_pandas_dtype`` would import pandas)."""
+
+
+def _bits(buffer: pa.Buffer, offset: int, n: int) -> np.ndarray:
+    """(n,) bool of a bit-packed Arrow buffer (least significant bit first) from bit ``offset``."""
+    raw = np.frombuffer(buffer, dtype=np.uint8)
+    return np.unpackbits(raw, bitorder="little")[offset:offset + n].astype(bool)
+
+
+def to_numpy(column: pa.Array | pa.ChunkedArray) -> np.ndarray:
+    """``column.to_numpy(zero_copy_only=False)`` (a copy) without pyarrow's pandas shim, for the column types
+    the shards hold: fixed-width integers and floats (with nulls: NaN, integers then as float64, as pyarrow gives),
+    booleans (with nulls: an object array with None), strings (an object array of str / None).
+    Anything else goes to ``to_numpy`` itself (tests/test_data_manifests.py compares the two)."""
+    if isinstance(column, pa.ChunkedArray):
+        if column.num_chunks == 1:
+            column = column.chunk(0)
+        elif column.num_chunks == 0:
+            column = pa.array([], type=column.type)
+        else:
+            column = pa.concat_arrays(column.chunks)
+    t, n = column.type, len(column)
+    valid = None
+    if column.null_count:
+        valid = _bits(column.buffers()[0], column.offset, n)
+    if t in _NUMPY_TYPES:
+        dtype = np.dtype(_NUMPY_TYPES[t])
+        if n == 0:
+            return np.zeros(0, dtype)
+        values = np.frombuffer(column.buffers()[1], dtype=dtype, count=n, offset=column.offset * dtype.itemsize).copy()
+        if valid is None:
+            return values
+        out = values if dtype.kind == "f" else values.astype(np.float64)
+        out[~valid] = np.nan
+        return out
+    if pa.types.is_boolean(t):
+        values = _bits(column.buffers()[1], column.offset, n) if n else np.zeros(0, bool)
+        if valid is None:
+            return values
+        out = values.astype(object)
+        out[~valid] = None
+        return out
+    if pa.types.is_string(t) or pa.types.is_large_string(t):
+        return np.asarray(column.to_pylist(), dtype=object) if n else np.zeros(0, object)
+    return column.to_numpy(zero_copy_only=False)

@@ -737,3 +737,29 @@ def test_sweeps_of_the_older_schema_version_still_validate(tmp_path):
     assert any(i.check == "manifest.schema_version" for i in report.issues)
     with pytest.raises(KeyError, match="not readable"):
         shard_kind("sweeps", "0.9")
+
+
+def test_to_numpy_matches_pyarrow():
+    """data_manifests.arrow_arrays.to_numpy (no pandas) gives what ``to_numpy(zero_copy_only=False)`` gives: numbers
+    of every width, booleans, strings, with and without nulls, sliced, chunked, empty."""
+    import numpy as np
+    import pyarrow as pa
+
+    from data_manifests.arrow_arrays import to_numpy
+
+    cases = [pa.array(v, t) for t in (pa.int8(), pa.int16(), pa.int32(), pa.int64(), pa.uint8(), pa.uint32(), pa.uint64(),
+                                      pa.float32(), pa.float64())
+             for v in ([1, 2, 3, 4, 5, 6, 7, 8, 9], [1, None, 3, 4, None, 6, 7, 8, 9], [])]
+    cases += [pa.array([True, False, True, True, False, False, True, False, True, True]),
+              pa.array([True, None, False, True, None, False, True, False, True]),
+              pa.array(["a", "bc", None, ""]), pa.array(["x", "y"]), pa.array([], pa.string()), pa.array([], pa.bool_())]
+    cases += [c.slice(3) for c in cases if len(c) > 4] + [c.slice(1, 2) for c in cases if len(c) > 4]
+    chunked = [pa.chunked_array([pa.array([1.5, None]), pa.array([3.0])]), pa.chunked_array([], pa.int32()),
+               pa.chunked_array([pa.array([7], pa.int64())])]
+    for c in cases + chunked:
+        got, want = to_numpy(c), c.to_numpy(zero_copy_only=False)
+        assert got.dtype == want.dtype and got.shape == want.shape, (c.type, got, want)
+        if got.dtype.kind == "f":
+            np.testing.assert_array_equal(got, want)  # NaN equal to NaN
+        else:
+            assert got.tolist() == want.tolist(), (c.type, got, want)

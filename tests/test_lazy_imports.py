@@ -137,7 +137,7 @@ def test_pcgen_lidars_loads_numpy_only(tmp_path):
 
 def test_pcgen_validate_loads_no_heavy_module(tmp_path, sweeps):
     modules = loaded(tmp_path, PCGEN, "validate", str(sweeps))
-    assert not heavy_in(modules), f"pcgen validate loads {heavy_in(modules)}"
+    assert not heavy_in(modules, (*HEAVY, "pandas", "scipy")), f"pcgen validate loads {heavy_in(modules, (*HEAVY, 'pandas', 'scipy'))}"
     assert "data_manifests.validate" in modules  # it did validate
 
 

@@ -7,12 +7,12 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from ..arrow_arrays import to_numpy
 from ..manifest import Manifest
 from ..opener import keys_problem, metadata_problems
 from ..schemas import ShardKind
 from ..shards import ShardInfo
 from .report import _Collector
-
 
 def _check_schema(file_schema: pa.Schema, kind: ShardKind, rel: str, c: _Collector) -> set[str]:
     """Compare a file's schema with the declared one; return the usable (declared, same-typed) columns."""
@@ -51,7 +51,7 @@ def _check_metadata(pf: pq.ParquetFile, manifest: Manifest, kind: ShardKind, inf
 def _check_keys(inst_arr: pa.Array, info: ShardInfo, c: _Collector) -> np.ndarray:
     """Compare a shard's distinct instance ids with the manifest; return them per row (object array)."""
     rel = info.path
-    inst = np.asarray(inst_arr.to_pylist(), dtype=object)  # to_numpy(zero_copy_only=False) would import pandas for strings
+    inst = np.asarray(to_numpy(inst_arr), dtype=object)
     c.ran("shard.keys")
     problem = keys_problem([str(k) for k in pc.unique(inst_arr).to_pylist()], info)
     if problem is not None:

@@ -6,12 +6,12 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from ..arrow_arrays import to_numpy
 from ..schemas import LATENT_KINDS
 from ..shards import ShardInfo
 from .arrays import _one_array
 from .files import _check_keys
 from .report import _Collector
-
 LATENTS_KIND = "latents"
 """Manifest kind of latents folders (rows checked by :func:`_check_latent_rows`)."""
 
@@ -42,7 +42,7 @@ def _check_latent_rows(
     c.ran("rows.finite")
     col = _one_array(table.column("latent"))
     dim = col.type.list_size
-    values = np.asarray(pc.list_flatten(col).to_numpy(zero_copy_only=False), dtype=np.float64).reshape(-1, dim)
+    values = np.asarray(to_numpy(pc.list_flatten(col)), dtype=np.float64).reshape(-1, dim)
     bad = ~np.isfinite(values).all(axis=1)
     for r in np.flatnonzero(bad):
         c.error("rows.finite", rel, f"instance {ids[r]!r} sweep {None if sweeps[r] < 0 else sweeps[r]}: latent has non-finite values")

@@ -10,11 +10,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..arrow_arrays import to_numpy
 from ..manifest import STATUS_COMPLETE, Manifest
 from ..shards import ShardInfo
 from .arrays import _floats, _one_array, _segment_sum, _vec3
 from .report import _Collector
-
 
 @dataclass
 class _InstanceAcc:
@@ -128,7 +128,7 @@ def _provenance_columns(read: Any, good: set[str]) -> dict[str, np.ndarray]:
         if name in good:
             arr = read(name)
             prov[name] = (
-                _floats(arr) if name == "metres_per_unit" else np.asarray(arr.to_numpy(zero_copy_only=False), dtype=object)
+                _floats(arr) if name == "metres_per_unit" else np.asarray(to_numpy(arr), dtype=object)
             )
     return prov
 

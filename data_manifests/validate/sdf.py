@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..arrow_arrays import to_numpy
 from ..manifest import Manifest
 from .arrays import _list_offsets_values, _segment_sum
 from .files import _check_keys
@@ -27,7 +28,7 @@ def _check_sdf_rows(shard: _Shard) -> bool:
     ctx = _RowCtx(rel, inst, None, n)
     num = None
     if "num_samples" in good:
-        num = np.asarray(read("num_samples").to_numpy(zero_copy_only=False), dtype=np.int64)
+        num = np.asarray(to_numpy(read("num_samples")), dtype=np.int64)
         shard.stats["samples"] += int(num.sum())
         want = exp.get("samples_per_instance")
         if want is not None:
@@ -36,7 +37,7 @@ def _check_sdf_rows(shard: _Shard) -> bool:
                 c.error("rows.samples", rel, f"{ctx.label(i)}: num_samples is {int(num[i])}, expected {int(want)}")
     if "sign_method" in good and "sign_method" in exp:
         c.ran("rows.sign_method")
-        methods = np.asarray(read("sign_method").to_numpy(zero_copy_only=False), dtype=object)
+        methods = np.asarray(to_numpy(read("sign_method")), dtype=object)
         for i in np.flatnonzero(methods != exp["sign_method"]):
             c.error("rows.sign_method", rel, f"{ctx.label(i)}: sign_method {methods[i]!r} != {exp['sign_method']!r}")
 
@@ -56,7 +57,7 @@ def _check_sdf_rows(shard: _Shard) -> bool:
     if "sdf" in good:
         offsets, values = _list_offsets_values(read("sdf"))
         lengths["sdf"] = np.diff(offsets)
-        sdf = np.asarray(values.to_numpy(zero_copy_only=False), dtype=np.float32)
+        sdf = np.asarray(to_numpy(values), dtype=np.float32)
         finite = np.isfinite(sdf)
         bad = _segment_sum(~finite, offsets)
         for i in np.flatnonzero(bad):

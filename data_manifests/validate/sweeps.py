@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..arrow_arrays import to_numpy
 from ..manifest import Manifest
 from .arrays import _floats, _list_offsets_values, _segment_sum, _vec3
 from .files import _check_keys
@@ -29,7 +30,7 @@ def _check_shard_rows(shard: _Shard) -> bool:
     if "instance_id" in good:
         inst = _check_keys(read("instance_id"), shard.info, c)
     if "sweep_index" in good:
-        sweep = np.asarray(read("sweep_index").to_numpy(zero_copy_only=False), dtype=np.int64)
+        sweep = np.asarray(to_numpy(read("sweep_index")), dtype=np.int64)
     ctx = _RowCtx(rel, inst, sweep, n)
     shard.stats["rows"] += n
 
@@ -41,7 +42,7 @@ def _check_shard_rows(shard: _Shard) -> bool:
     origin = _vec3(read("sensor_origin")) if "sensor_origin" in good else None
     # Real rows are exempt from the synthetic pose protocol's checks (range, height, one side).
     real = (
-        np.asarray(read("is_real").to_numpy(zero_copy_only=False), dtype=bool)
+        np.asarray(to_numpy(read("is_real")), dtype=bool)
         if "is_real" in good
         else np.zeros(n, dtype=bool)
     )
@@ -58,7 +59,7 @@ def _check_shard_rows(shard: _Shard) -> bool:
     # -- per-point lists: lengths, finiteness, bounds
     num_points = None
     if "num_points" in good:
-        num_points = np.asarray(read("num_points").to_numpy(zero_copy_only=False), dtype=np.int64)
+        num_points = np.asarray(to_numpy(read("num_points")), dtype=np.int64)
         shard.stats["points"] += int(num_points.sum())
     bound = exp.get("points_bound")
     for name in LIST_COLUMNS:
