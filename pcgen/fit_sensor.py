@@ -70,10 +70,10 @@ from typing import Any
 import numpy as np
 
 from data_manifests.storage import Location, write_bytes_atomic
-from pcgen.compare import ALPHA_PER_M, azimuth_steps_deg, dcd_from_neighbours, elevation_deg, estimate_rings, read_sweeps
+from pcgen.compare import azimuth_steps_deg, dcd_from_neighbours, elevation_deg, estimate_rings, read_sweeps
 from pcgen.fit_sensor_config import FitSensorConfig  # re-exported: numpy-free, for the command line
 from pcgen.lidar import DropModel, LidarConfig, SensorConfigError, resolve_lidar
-from pcgen.lidar.learned_drop import FEATURES, LearnedDrop, fit_logistic, inclination_ranks, ray_features
+from pcgen.lidar.learned_drop import FEATURES, fit_logistic, inclination_ranks, ray_features
 from pcgen.occlusion import OcclusionConfig, footprint_ranges, occluded_mask
 
 __all__ = ["FitSensorConfig", "FitError", "GRIDS", "PARAMETERS", "COLUMN_ROUNDING", "split_instances",
