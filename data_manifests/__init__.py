@@ -16,7 +16,6 @@ trainer, a notebook, pandas / polars / duckdb users) can depend on it.
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING, Any
 
 from .lazy import resolve_lazy
@@ -79,13 +78,7 @@ _WHOLE = ("schemas", "shards", "manifest", "validate", "datasets", "lock")  # lo
 
 
 def __getattr__(name: str) -> Any:
-    if name != "__all__":
-        return resolve_lazy(__name__, name, _MODULE_OF, globals())
-    names = list(_OWN_ALL)
-    for module in _WHOLE:
-        names += importlib.import_module(f"{__name__}.{module}").__all__
-    globals()[name] = names
-    return names
+    return resolve_lazy(__name__, name, _MODULE_OF, globals(), _OWN_ALL, _WHOLE)
 
 
 def __dir__() -> list[str]:

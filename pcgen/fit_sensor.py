@@ -73,7 +73,7 @@ from data_manifests.storage import Location, write_bytes_atomic
 from pcgen.compare import azimuth_steps_deg, dcd_from_neighbours, elevation_deg, estimate_rings, read_sweeps
 from pcgen.fit_sensor_config import FitSensorConfig  # re-exported: numpy-free, for the command line
 from pcgen.lidar import DropModel, LidarConfig, SensorConfigError, resolve_lidar
-from pcgen.lidar.learned_drop import FEATURES, fit_logistic, inclination_ranks, ray_features
+from pcgen.lidar.learned_drop import FEATURES, fit_logistic, ray_features
 from pcgen.occlusion import OcclusionConfig, footprint_ranges, occluded_mask
 
 __all__ = ["FitSensorConfig", "FitError", "GRIDS", "PARAMETERS", "COLUMN_ROUNDING", "split_instances",
@@ -187,18 +187,18 @@ class _Sweep:
     occlusion: OcclusionConfig
     column: np.ndarray
     """(N,) azimuth column of each return."""
-    rank: np.ndarray
-    """(N,) place of each return's beam in the sensor's beams sorted by inclination."""
     z_bounds: tuple[float, float]
     """The mesh box's lowest and highest z, canonical units (the learned drop's height feature)."""
     labels: dict[float, np.ndarray]
-    """Per tolerance of :data:`LABEL_TOLERANCES`: (N,) bool, the real sweep has a return in that footprint."""
+    """Per tolerance of :data:`LABEL_TOLERANCES` (when the learned drop is fitted): (N,) bool, the real sweep has a
+    return in that footprint."""
 
 
 def _cast(items, lidar: LidarConfig, seed: int, real: dict, failures: list[dict],
-          occlusion: OcclusionConfig = OcclusionConfig(mode="off")) -> dict[str, list[_Sweep]]:
+          occlusion: OcclusionConfig = OcclusionConfig(mode="off"), label_tolerances: tuple[float, ...] = ()) -> dict[str, list[_Sweep]]:
     """Noise-free replay of every item's sweeps with their streams (one list of sweeps per instance), with
-    the nearest occluder of each return's footprint when ``occlusion`` is active."""
+    the nearest occluder of each return's footprint when ``occlusion`` is active and the learned drop's
+    labels for each footprint of ``label_tolerances``."""
     from pcgen.meshes.sources import MeshError, load_mesh
     from pcgen.raycast import make_caster
     from pcgen.scan import scan_sweeps
@@ -227,7 +227,6 @@ def _cast(items, lidar: LidarConfig, seed: int, real: dict, failures: list[dict]
         phases = [p.phase_deg if p.phase_deg is not None else float(d) for p, d in zip(item.poses, drawn)]
         origins = [np.asarray(p.origin, np.float64) for p in item.poses]
         caster = make_caster(mesh.vertices, mesh.faces, "open3d")
-        ranks = inclination_ranks(clean.inclinations_deg)
         z_bounds = (float(mesh.bounds[0][2]), float(mesh.bounds[1][2]))
         scans = scan_sweeps(caster, clean, origins, phases, mpu, [None] * len(origins), mesh.bounds)
         if not any(len(s) for s in scans):
@@ -253,11 +252,11 @@ def _cast(items, lidar: LidarConfig, seed: int, real: dict, failures: list[dict]
                                        item.occluders.of_sweep(p.sweep_index), occlusion)
             labels = {t: np.isfinite(footprint_ranges(clean, phase, origin, scan.ring, scan.column, r.points / mpu,
                                                       OcclusionConfig(azimuth_tolerance_steps=t, elevation_tolerance_spacings=t)))
-                      for t in LABEL_TOLERANCES}
+                      for t in label_tolerances}
             sweeps.append(_Sweep(key, mpu, origin, unit, rng_u, scan.incidence_deg.astype(np.float64), ring,
                                  normal, uniform, np.lexsort((az, ring)), az, r.points, r.origin,
                                  cKDTree(r.points) if len(r.points) else None, occ, occlusion,
-                                 scan.column.astype(np.int64), ranks[ring], z_bounds, labels))
+                                 scan.column.astype(np.int64), z_bounds, labels))
         out[iid] = sweeps
     return out
 
@@ -277,7 +276,7 @@ def _noisy_range(s: _Sweep, lidar: LidarConfig) -> np.ndarray:
 def _features(s: _Sweep, lidar: LidarConfig, rng_u: np.ndarray, hidden: np.ndarray) -> np.ndarray:
     """(N, 5) the learned drop's features of the returns at ranges ``rng_u`` (:func:`pcgen.lidar.learned_drop.ray_features`)."""
     z = s.origin_u[2] + s.unit[:, 2] * rng_u
-    return ray_features(s.rank, s.column, lidar.columns, lidar.inclinations_deg, s.ring, rng_u * s.mpu,
+    return ray_features(s.ring, s.column, lidar.columns, lidar.inclinations_deg, rng_u * s.mpu,
                         np.cos(np.radians(s.incidence)), z, s.z_bounds, ~hidden)
 
 
@@ -553,7 +552,8 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
     step_fit = sensor.azimuth_step_deg
     failures: list[dict] = []
     by_id = {it.instance_id: it for it in plan.items}
-    cast = _cast([by_id[i] for i in fit_ids + held_ids], sensor, config.seed, real_sweeps, failures, occlusion)
+    cast = _cast([by_id[i] for i in fit_ids + held_ids], sensor, config.seed, real_sweeps, failures, occlusion,
+                 LABEL_TOLERANCES if config.learned_drop != "off" else ())
     groups = {g: [s for i in ids for s in cast.get(i, [])] for g, ids in (("fit", fit_ids), ("held_out", held_ids))}
     if not groups["fit"]:
         raise FitError(f"{real}: no fit vehicle could be replayed ({len(failures)} failures"

@@ -17,7 +17,7 @@ import numpy as np
 
 from pcgen.beams import beam_directions, subray_offsets, visible_window
 from pcgen.lidar import LidarConfig
-from pcgen.lidar.learned_drop import inclination_ranks, ray_features
+from pcgen.lidar.learned_drop import ray_features
 from pcgen.raycast import RayCaster
 
 Hider = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -211,9 +211,8 @@ def _finish(
         p = lidar.drop.keep_probability(incidence, rng_units * metres_per_unit, lidar.max_range_m)
         if lidar.drop.learned is not None:
             visible = np.ones(len(points), bool) if hidden is None else ~hidden
-            features = ray_features(inclination_ranks(lidar.inclinations_deg)[ring], column, lidar.columns,
-                                    lidar.inclinations_deg, ring, rng_units * metres_per_unit, cos_inc, points[:, 2],
-                                    (box[0][2], box[1][2]), visible)
+            features = ray_features(ring, column, lidar.columns, lidar.inclinations_deg, rng_units * metres_per_unit,
+                                    cos_inc, points[:, 2], (box[0][2], box[1][2]), visible)
             p = p * lidar.drop.learned.keep_probability(features)
         keep = u < p
     hidden_count = 0

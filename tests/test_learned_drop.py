@@ -37,7 +37,7 @@ def test_ranks_follow_inclination_not_ring_order():
 
 
 def test_ray_features_columns():
-    f = ray_features(np.array([0, 1]), np.array([5, 6]), 100, [1.0, -1.0], np.array([1, 0]), np.array([np.e, 1.0]),
+    f = ray_features(np.array([1, 0]), np.array([5, 6]), 100, [1.0, -1.0], np.array([np.e, 1.0]),
                      np.array([0.5, 1.0]), np.array([0.0, 1.0]), (-1.0, 1.0), np.array([True, True]))
     assert f.shape == (2, len(FEATURES))
     np.testing.assert_allclose(f[:, 0], [1.0, 0.0])          # ln(range_m)

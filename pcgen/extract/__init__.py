@@ -18,7 +18,6 @@ ground-truth cloud.
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING, Any
 
 from data_manifests.lazy import resolve_lazy
@@ -73,13 +72,7 @@ _WHOLE = ("crop", "kitti")
 
 
 def __getattr__(name: str) -> Any:
-    if name != "__all__":
-        return resolve_lazy(__name__, name, _MODULE_OF, globals())
-    names = list(_OWN_ALL)
-    for module in _WHOLE:
-        names += importlib.import_module(f"{__name__}.{module}").__all__
-    globals()[name] = names
-    return names
+    return resolve_lazy(__name__, name, _MODULE_OF, globals(), _OWN_ALL, _WHOLE)
 
 
 def __dir__() -> list[str]:

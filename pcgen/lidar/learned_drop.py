@@ -120,19 +120,21 @@ def neighbour_fraction_reference(rank, column, visible, columns: int, beams: int
     return np.asarray(out, np.float64)
 
 
-def ray_features(rank: np.ndarray, column: np.ndarray, columns: int, inclinations_deg, ring: np.ndarray,
+def ray_features(ring: np.ndarray, column: np.ndarray, columns: int, inclinations_deg,
                  range_m: np.ndarray, cos_incidence: np.ndarray, z: np.ndarray, z_bounds: tuple[float, float],
                  visible: np.ndarray) -> np.ndarray:
     """(N, 5) float64 features of N returns in :data:`FEATURES` order.
 
-    ``rank`` (N,): each return's beam place in inclination order (:func:`inclination_ranks` of its
-    ring); ``column`` (N,); ``ring`` (N,) index into ``inclinations_deg``; ``range_m`` (N,) metres
+    ``ring`` (N,) index into ``inclinations_deg`` (the neighbours are taken in inclination order,
+    :func:`inclination_ranks`); ``column`` (N,) of ``columns``; ``range_m`` (N,) metres
     (after noise); ``cos_incidence`` (N,); ``z`` (N,) heights, canonical units; ``z_bounds`` the mesh
     box's lowest and highest z, canonical units; ``visible`` (N,) bool: not occluded.
     """
     lo, hi = float(z_bounds[0]), float(z_bounds[1])
     height = (np.asarray(z, np.float64) - lo) / max(hi - lo, 1e-12)
-    incl = np.asarray(inclinations_deg, np.float64)[np.asarray(ring, np.int64)]
+    ring = np.asarray(ring, np.int64)
+    incl = np.asarray(inclinations_deg, np.float64)[ring]
+    rank = inclination_ranks(inclinations_deg)[ring]
     with np.errstate(divide="ignore"):
         log_range = np.log(np.maximum(np.asarray(range_m, np.float64), 1e-6))
     return np.stack([log_range, np.asarray(cos_incidence, np.float64), incl, height,

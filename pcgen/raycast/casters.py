@@ -13,6 +13,8 @@ from typing import Protocol
 
 import numpy as np
 
+from pcgen.raycast.backends import RENDER_BACKENDS, TEST_ONLY_BACKENDS  # the names, stated once without numpy
+
 __all__ = [
     "Hits",
     "RayCaster",
@@ -182,10 +184,6 @@ class ReferenceCaster:
 
 BACKENDS: dict[str, type] = {"open3d": Open3dCaster, "embreex": EmbreexCaster, "reference": ReferenceCaster}
 """Every caster by name, the default first: what :func:`make_caster` and :func:`check_backend` accept."""
-TEST_ONLY_BACKENDS = ("reference",)
-"""Back ends for tests only (the slow numpy reference): accepted by the library, not offered to users."""
-RENDER_BACKENDS = tuple(name for name in BACKENDS if name not in TEST_ONLY_BACKENDS)
-"""The back ends ``pcgen render --backend`` offers: :data:`BACKENDS` without :data:`TEST_ONLY_BACKENDS`."""
 
 
 def check_backend(backend: str) -> None:
