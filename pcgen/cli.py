@@ -567,6 +567,7 @@ def fit_sensor(
     lidar: Annotated[str, typer.Option(help="Starting sensor (preset or file): its beams, range and FPA are kept, its drop and noise are where the search starts.")] = config_default(FitSensorConfig, "lidar"),
     report: Annotated[Optional[Path], typer.Option("--report", help="JSON report (default: --out with suffix .json).")] = None,
     fit_fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help="Share of the vehicles (by sha256 of the instance id) fitted on; the rest are held out.")] = config_default(FitSensorConfig, "fit_fraction"),
+    fit_vehicles: Annotated[str, typer.Option("--fit-vehicles", help="Comma-separated instance ids to fit on instead of the hash split (--fit-fraction unused); the rest are held out.")] = "",
     seed: Annotated[int, typer.Option(help="Seed of the replay's phases and noise and drop streams.")] = config_default(FitSensorConfig, "seed"),
     keep_columns: Annotated[bool, typer.Option("--keep-columns", help="Keep the sensor's columns instead of measuring them from the real azimuth step.")] = not config_default(FitSensorConfig, "fit_columns"),
     passes: Annotated[int, typer.Option(min=1, help="Most coordinate-descent passes.")] = config_default(FitSensorConfig, "passes"),
@@ -587,7 +588,7 @@ def fit_sensor(
     from pcgen.fit_sensor import fit_sensor as run_fit
     from pcgen.meshes.sources import MeshError
 
-    config = FitSensorConfig(lidar=lidar, fit_fraction=fit_fraction, seed=seed, fit_columns=not keep_columns, passes=passes,
+    config = FitSensorConfig(lidar=lidar, fit_fraction=fit_fraction, fit_vehicles=tuple(v for v in (x.strip() for x in fit_vehicles.split(",")) if v), seed=seed, fit_columns=not keep_columns, passes=passes,
                              alpha_per_m=alpha, occlusion=occlusion, learned_drop=learned_drop)
     try:
         r = run_fit(real, meshes, out, config, report_path,

@@ -11,8 +11,8 @@ factor 2 of density would be fitted to the wrong thing). Everything else (beams,
 the ``--lidar`` sensor's.
 
 How: the vehicles of ``REAL`` are split by the sha256 of their instance id (sorted by it, the first
-``fit_fraction`` of them, at least one, are the *fit* set, the rest *held out*; both lists are in the
-report). Every sweep is replayed as ``pcgen render --poses REAL --meshes SOURCE`` replays it
+``fit_fraction`` of them, at least one, are the *fit* set, the rest *held out*, unless ``fit_vehicles``
+names the fit set; both lists are in the report). Every sweep is replayed as ``pcgen render --poses REAL --meshes SOURCE`` replays it
 (:mod:`pcgen.replay`: the sensor at the row's ``sensor_origin``, the row's ``metres_per_unit``, the row's
 azimuth phase or the one drawn from ``(seed, instance id)``, culled to the mesh's box), cast once
 without noise and drop; range noise and drop are then applied exactly as the renderer applies them
@@ -115,8 +115,17 @@ def _hash(iid: str) -> str:
     return hashlib.sha256(iid.encode()).hexdigest()
 
 
-def split_instances(ids: list[str], fraction: float) -> tuple[list[str], list[str]]:
-    """(fit, held out): the ids sorted by sha256, the first ``max(1, round(fraction * n))`` fit; each list sorted."""
+def split_instances(ids: list[str], fraction: float, chosen: tuple[str, ...] = ()) -> tuple[list[str], list[str]]:
+    """(fit, held out), each sorted: the ``chosen`` ids and the rest when ``chosen`` is given, else the ids
+    sorted by sha256, the first ``max(1, round(fraction * n))`` fit.
+
+    Raises :class:`FitError` when a chosen id is not among ``ids``."""
+    if chosen:
+        unknown = sorted(set(chosen) - set(ids))
+        if unknown:
+            raise FitError(f"--fit-vehicles: no vehicle {', '.join(unknown)} in the folder; its vehicles: "
+                           + ", ".join(sorted(set(ids))))
+        return sorted(set(chosen)), sorted(set(ids) - set(chosen))
     ranked = sorted(set(ids), key=lambda i: (_hash(i), i))
     k = min(len(ranked), max(1, int(round(fraction * len(ranked)))))
     return sorted(ranked[:k]), sorted(ranked[k:])
@@ -537,7 +546,7 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
     real_sweeps, real_info = read_sweeps(real)
     plan = plan_replay(real, meshes, occluders=occlusion.mode != "off")
     occlusion = occlusion.resolved(sum(it.occluders is not None for it in plan.items))
-    fit_ids, held_ids = split_instances([it.instance_id for it in plan.items], config.fit_fraction)
+    fit_ids, held_ids = split_instances([it.instance_id for it in plan.items], config.fit_fraction, config.fit_vehicles)
     table = np.asarray(start.inclinations_deg, np.float64)
     keys = {g: sorted(k for k in real_sweeps if k[0] in set(ids)) for g, ids in (("fit", fit_ids), ("held_out", held_ids))}
 
@@ -652,8 +661,9 @@ def fit_sensor(real: Location, meshes: str, out: str | Path, config: FitSensorCo
         "fitted": {"columns": written.columns, **_params(written),
                    "learned": dataclasses.asdict(written.drop.learned) if written.drop.learned is not None else None},
         "config": dataclasses.asdict(config),
-        "split": {"rule": f"vehicles sorted by sha256(instance_id); the first max(1, round({config.fit_fraction} * n)) fit, "
-                          "the rest held out", "fit": fit_ids, "held_out": held_ids},
+        "split": {"rule": ("the vehicles of --fit-vehicles fit, the rest held out" if config.fit_vehicles else
+                           f"vehicles sorted by sha256(instance_id); the first max(1, round({config.fit_fraction} * n)) fit, "
+                           "the rest held out"), "fit": fit_ids, "held_out": held_ids},
         "columns": {"measured_step_deg": step_real, "fitted": config.fit_columns},
         "occlusion": occlusion.to_dict(),
         "objective": {"formula": "median |ln((n_sim + 1) / (n_real + 1))| + W_DCD * mean DCD + W_ROUGH * |ln(rough_sim / rough_real)|",

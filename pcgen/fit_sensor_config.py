@@ -22,6 +22,9 @@ class FitSensorConfig:
     """The starting sensor (preset or file): its beams, range and FPA are kept, its drop and noise are the start."""
     fit_fraction: float = 0.5
     """Share of the vehicles (by the sha256 of the instance id) in the fit set; the rest are held out."""
+    fit_vehicles: tuple[str, ...] = ()
+    """Instance ids to fit on instead of the hash split (``fit_fraction`` is then unused); the rest are held
+    out. Empty: the hash split."""
     seed: int = 0
     """Seed of the replay's phases (rows without one) and of the noise and drop streams."""
     fit_columns: bool = True

@@ -144,6 +144,7 @@ FIELDS: dict[tuple[str, str, str], Field] = {
         ("compare", "no_figures"): Field(CompareConfig, "figures", operator.not_),
         ("fit-sensor", "lidar"): Field(FitSensorConfig, "lidar"),
         ("fit-sensor", "fit_fraction"): Field(FitSensorConfig, "fit_fraction"),
+        ("fit-sensor", "fit_vehicles"): Field(FitSensorConfig, "fit_vehicles", ",".join),
         ("fit-sensor", "seed"): Field(FitSensorConfig, "seed"),
         ("fit-sensor", "keep_columns"): Field(FitSensorConfig, "fit_columns", operator.not_),
         ("fit-sensor", "passes"): Field(FitSensorConfig, "passes"),

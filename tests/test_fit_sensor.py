@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pcgen import cli as pcgen_cli
-from pcgen.fit_sensor import GRIDS, ring_roughness_m, split_instances
+from pcgen.fit_sensor import GRIDS, FitError, ring_roughness_m, split_instances
 from pcgen.lidar import load_sensor_file
 
 TRUTH = {"base_rate": 0.2, "grazing_start_deg": 60.0, "grazing_rate": 0.8, "far_rate": 0.6, "range_noise_m": 0.03}
@@ -47,6 +47,14 @@ def test_split_is_by_hash_and_deterministic():
     assert split_instances(list(reversed(ids)), 0.5) == (fit, held)
     assert split_instances(["a"], 0.5) == (["a"], [])
     assert split_instances(ids, 1.0) == (ids, [])
+
+
+def test_split_by_named_vehicles_swaps_the_folds():
+    ids = [f"v{k}" for k in range(7)]
+    fit, held = split_instances(ids, 0.5)
+    assert split_instances(ids, 0.5, tuple(held)) == (held, fit)  # the other fold: fit on the held-out ones
+    with pytest.raises(FitError, match=r"--fit-vehicles: no vehicle nope in the folder; its vehicles: v0, v1"):
+        split_instances(ids, 0.5, ("v1", "nope"))
 
 
 def test_ring_roughness_reads_the_range_noise():
@@ -119,6 +127,15 @@ def test_fit_sensor_on_two_real_kitti_tracks(tmp_path):
     assert report["columns"]["measured_step_deg"] == pytest.approx(0.18, abs=0.01) and report["fitted"]["columns"] == 2000
     assert report["after"]["fit"]["median_abs_log_count_ratio"] < report["before"]["fit"]["median_abs_log_count_ratio"]
     assert load_sensor_file(out).columns == 2000
+    # the other fold: fit on the held-out vehicle, hold out the fitted one
+    swapped = tmp_path / "swapped.toml"
+    _pcgen("fit-sensor", real, "--meshes", "procedural:1", "--lidar", "kitti", "--out", swapped, "--passes", "1",
+           "--learned-drop", "off", "--fit-vehicles", report["split"]["held_out"][0])
+    split = json.loads(swapped.with_suffix(".json").read_text())["split"]
+    assert (split["fit"], split["held_out"]) == (report["split"]["held_out"], report["split"]["fit"])
+    assert "--fit-vehicles" in split["rule"]
+    _pcgen("fit-sensor", real, "--meshes", "procedural:1", "--out", tmp_path / "bad.toml", "--fit-vehicles", "nope", code=2)
+    assert not (tmp_path / "bad.toml").exists()
 
 
 def test_fit_sensor_with_occlusion_is_the_occluded_replay(tmp_path):
