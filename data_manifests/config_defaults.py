@@ -14,7 +14,7 @@ import dataclasses
 import inspect
 from typing import Any
 
-__all__ = ["config_default"]
+__all__ = ["comma_list", "config_default"]
 
 
 def config_default(owner: Any, path: str) -> Any:
@@ -50,3 +50,10 @@ def _default(owner: Any, name: str) -> Any:
             raise KeyError(f"{getattr(owner, '__qualname__', owner)}() has no parameter {name!r} with a default")
         return params[name].default
     raise TypeError(f"config_default: {owner!r} is neither a dataclass nor a function")
+
+
+def comma_list(value: str) -> tuple[str, ...]:
+    """A comma-separated option value as the tuple a config holds: items stripped, empty ones left out
+    (``"Car, Van,"`` -> ``("Car", "Van")``, ``""`` -> ``()``)."""
+    return tuple(item for item in (part.strip() for part in value.split(",")) if item)
+

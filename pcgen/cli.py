@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
-from data_manifests.config_defaults import config_default
+from data_manifests.config_defaults import comma_list, config_default
 from data_manifests.executor import ExecutorConfig
 from data_manifests.exit_codes import check_output_file, check_output_folder, cli_group, exit_job
 from pcgen.compare_config import CompareConfig
@@ -392,7 +392,7 @@ def extract(
 
     try:
         config = ExtractConfig(
-            format=fmt, categories=tuple(c.strip() for c in categories.split(",") if c.strip()), margin_m=margin,
+            format=fmt, categories=comma_list(categories), margin_m=margin,
             ground_height_m=ground_height, min_frames=min_frames, min_points=min_points, lidar=lidar,
             id_prefix=id_prefix, bin_columns=bin_columns,
         )
@@ -588,7 +588,7 @@ def fit_sensor(
     from pcgen.fit_sensor import fit_sensor as run_fit
     from pcgen.meshes.sources import MeshError
 
-    config = FitSensorConfig(lidar=lidar, fit_fraction=fit_fraction, fit_vehicles=tuple(v for v in (x.strip() for x in fit_vehicles.split(",")) if v), seed=seed, fit_columns=not keep_columns, passes=passes,
+    config = FitSensorConfig(lidar=lidar, fit_fraction=fit_fraction, fit_vehicles=comma_list(fit_vehicles), seed=seed, fit_columns=not keep_columns, passes=passes,
                              alpha_per_m=alpha, occlusion=occlusion, learned_drop=learned_drop)
     try:
         r = run_fit(real, meshes, out, config, report_path,

@@ -9,7 +9,7 @@ import typer
 
 import pipelines.demo
 from pipelines.real_study import DEFAULT_VARIANTS
-from data_manifests.config_defaults import config_default
+from data_manifests.config_defaults import comma_list, config_default
 from data_manifests.exit_codes import NOTHING_DONE, check_output_folder, cli_group, job_exit_code
 
 # Exit codes: the rule of data_manifests.exit_codes (0 all done, 1 some items failed and recorded,
@@ -45,7 +45,7 @@ def demo(
 @app.command()
 def run(
     out: Annotated[Path, typer.Option("--out", help="Run folder: every stage's outputs, pipeline.json, report/.")],
-    preset: Annotated[str, typer.Option(help="Pipeline preset: ci (minutes on 2 cores), cpu (55-100 minutes), apollo (real CAD cars, about 2 hours), paper (GPU).")] = "ci",
+    preset: Annotated[str, typer.Option(help="Pipeline preset: ci (minutes on 2 cores), cpu (about an hour on 2 cores), apollo (real CAD cars, about 1.5 hours), paper (GPU).")] = "ci",
     until: Annotated[Optional[str], typer.Option(help="Stop after this stage (split, render, meshes, sdf, decoder, latents, train_mv, reconstruct, evaluate, studies, real, report).")] = None,
     dataset: Annotated[Optional[str], typer.Option(help="Dataset definition (name or .toml) instead of the preset's.")] = None,
     device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda (default: the preset's).")] = None,
@@ -76,7 +76,7 @@ def run(
     logging.getLogger("pipelines").setLevel(logging.INFO)
     overrides = {"dataset": dataset, "device": device, "workers": workers, "threads": threads, "train_processes": train_processes,
                  "real": real, "real_format": real_format, "real_sweeps": real_sweeps, "real_sweep_rule": real_sweep_rule,
-                 "real_categories": None if real_categories is None else tuple(c.strip() for c in real_categories.split(",") if c.strip())}
+                 "real_categories": None if real_categories is None else comma_list(real_categories)}
     try:
         config = pipeline_preset(preset, **{k: v for k, v in overrides.items() if v is not None})
     except ValueError as exc:
@@ -118,7 +118,7 @@ def real_study(
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("pipelines").setLevel(logging.INFO)
     try:
-        rows = run_real_study(out, tuple(v.strip() for v in variants.split(",") if v.strip()))
+        rows = run_real_study(out, comma_list(variants))
     except (StageError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(NOTHING_DONE)

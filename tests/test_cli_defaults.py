@@ -23,7 +23,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from data_manifests.config_defaults import config_default
+from data_manifests.config_defaults import comma_list, config_default
 from data_manifests.executor import ExecutorConfig
 from mvdeepsdf import cli as mv_cli
 from mvdeepsdf.evaluation.scoring import EvalConfig, evaluate
@@ -83,8 +83,6 @@ def _tuple(value: Any) -> tuple:
     return tuple(value or ())
 
 
-def _commas(value: str) -> tuple[str, ...]:
-    return tuple(c.strip() for c in value.split(",") if c.strip())
 
 
 def _executor(command: str) -> dict:
@@ -122,7 +120,7 @@ FIELDS: dict[tuple[str, str, str], Field] = {
         ("sdf", "units"): Field(resolve_meshes, "units"),
         **_executor("sdf"),
         **_job("sdf", sdf_dataset),
-        ("extract", "categories"): Field(ExtractConfig, "categories", _commas),
+        ("extract", "categories"): Field(ExtractConfig, "categories", comma_list),
         ("extract", "min_frames"): Field(ExtractConfig, "min_frames"),
         ("extract", "min_points"): Field(ExtractConfig, "min_points"),
         ("extract", "margin"): Field(ExtractConfig, "margin_m"),
@@ -144,7 +142,7 @@ FIELDS: dict[tuple[str, str, str], Field] = {
         ("compare", "no_figures"): Field(CompareConfig, "figures", operator.not_),
         ("fit-sensor", "lidar"): Field(FitSensorConfig, "lidar"),
         ("fit-sensor", "fit_fraction"): Field(FitSensorConfig, "fit_fraction"),
-        ("fit-sensor", "fit_vehicles"): Field(FitSensorConfig, "fit_vehicles", ",".join),
+        ("fit-sensor", "fit_vehicles"): Field(FitSensorConfig, "fit_vehicles", comma_list),
         ("fit-sensor", "seed"): Field(FitSensorConfig, "seed"),
         ("fit-sensor", "keep_columns"): Field(FitSensorConfig, "fit_columns", operator.not_),
         ("fit-sensor", "passes"): Field(FitSensorConfig, "passes"),
@@ -393,3 +391,9 @@ def test_config_default():
         config_default(RenderConfig, "lidar")
     with pytest.raises(KeyError, match="no parameter 'items' with a default"):
         config_default(render_dataset, "items")
+
+
+def test_comma_list():
+    assert comma_list("Car, Van,") == ("Car", "Van")
+    assert comma_list(" a ,, b ") == ("a", "b")
+    assert comma_list("") == () == comma_list(" , ")
