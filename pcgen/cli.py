@@ -190,8 +190,23 @@ def _given(ctx: typer.Context, name: str) -> bool:
     return source is not None and source.name in ("COMMANDLINE", "ENVIRONMENT")
 
 
-def _check_render_options(ctx: typer.Context, replay: bool) -> None:
+POSES_LIKE_UNUSED = {
+    "range_min": "the poses are drawn from the folder's sweeps",
+    "range_max": "the poses are drawn from the folder's sweeps",
+    "height_min": "the poses are drawn from the folder's sweeps",
+    "height_max": "the poses are drawn from the folder's sweeps",
+}
+"""``render`` options that do not apply with ``--poses-like`` (given explicitly: exit 2), and why."""
+
+
+def _check_render_options(ctx: typer.Context, replay: bool, poses_like: bool = False) -> None:
     """Exit 2 on an option given explicitly that the kind of render asked for would ignore."""
+    if replay and poses_like:
+        _fail("--poses-like does not apply with --poses: pose replay puts the sensor at each row's own sensor_origin")
+    if poses_like:
+        for name, why in POSES_LIKE_UNUSED.items():
+            if _given(ctx, name):
+                _fail(f"--{name.replace('_', '-')} does not apply with --poses-like: {why}")
     if replay:
         for name, why in REPLAY_UNUSED.items():
             if _given(ctx, name):
@@ -207,6 +222,7 @@ def render(
     meshes: MeshesOpt = MESHES,
     lidar: Annotated[str, typer.Option(help="Sensor: waymo, kitti, kitti_fitted, vdc, or a .toml/.json/.yaml file.")] = "waymo",
     poses: Annotated[Optional[str], typer.Option("--poses", help="Pose replay: a sweep folder (e.g. pcgen extract output); one sweep per row, the sensor at the row's sensor_origin and scale (metres_per_unit), keeping its instance_id, sweep_index, frame_id and track_id. --meshes is then one mesh for every vehicle, or a folder of <instance_id>.ply/.obj; --sweeps, the pose ranges, --real-length and --units do not apply (exit 2 when given).")] = None,
+    poses_like: Annotated[Optional[str], typer.Option("--poses-like", help="Draw the poses from a sweep folder's viewpoints (e.g. pcgen extract output of a driving log): each vehicle takes one of its tracks and --sweeps of that track's sensor positions, at the same metric range and height (pcgen/pose_pool.py); the pose ranges do not apply.")] = None,
     sweeps: Annotated[int, typer.Option(min=1, help="Sweeps per vehicle.")] = config_default(PoseConfig, "sweeps"),
     seed: Annotated[int, typer.Option(help="Global seed (per-vehicle randomness depends on seed and instance id only).")] = config_default(RenderConfig, "seed"),
     workers: WorkersOpt = WORKERS,
@@ -234,7 +250,7 @@ def render(
     replay the sensor positions of DIR's sweeps instead of sampling poses (pose replay, docs/real-data.md).
 
     Exit code 0: every vehicle rendered; 1: some failed (listed in manifest.json); 2: nothing rendered."""
-    _check_render_options(ctx, poses is not None)
+    _check_render_options(ctx, poses is not None, poses_like is not None)
     _start_job(out, verbose)
     from pcgen.job import render_dataset
     from pcgen.lidar import SensorConfigError, resolve_lidar
@@ -256,13 +272,24 @@ def render(
                        overwrite=overwrite, occlusion=occlusion)
         return
     splits = _dataset_splits(dataset, items)
-    config = RenderConfig(lidar=sensor, poses=poses, seed=seed, noise=not no_noise, backend=backend, cull=not no_cull)
+    pool = None
+    if poses_like is not None:
+        from data_manifests.opener import DatasetError
+        from pcgen.pose_pool import PosePoolError, read_pose_pool
+
+        try:
+            pool = read_pose_pool(poses_like)
+        except (DatasetError, PosePoolError) as exc:
+            _fail(f"--poses-like: {exc}")
+    config = RenderConfig(lidar=sensor, poses=poses, seed=seed, noise=not no_noise, backend=backend, cull=not no_cull,
+                          pose_pool=pool)
     summary = _run_job(
         "render", render_dataset, items, len(items), config, out, executor=executor, workers=workers,
         ray_address=ray_address, max_rows=max_rows, shard_instances=shard_instances, overwrite=overwrite, splits=splits,
     )
     _print_summary("render", out, summary, [
         ("lidar", sensor.name + (" (no noise)" if no_noise else "")),
+        *([("poses like", f"{pool.source} ({len(pool.tracks)} tracks, {pool.poses} poses)")] if pool is not None else []),
         ("instances", summary.instances),
         ("resumed from earlier run", summary.resumed_instances),
         ("sweeps", summary.sweeps),

@@ -13,6 +13,7 @@ import pyarrow as pa
 from data_manifests import SWEEPS
 from data_manifests.arrow_arrays import bool_array, fixed_size_list_array, full_array, list_array, numeric_array, string_array
 from pcgen.meshes.sources import LoadedMesh, MeshError
+from pcgen.pose_pool import sample_pool_poses
 from pcgen.poses import SensorPose, sample_poses
 from pcgen.raycast import make_caster
 from pcgen.render_config import RenderConfig  # re-exported: numpy-free, for the command line
@@ -45,7 +46,10 @@ def render_mesh(loaded: LoadedMesh, config: RenderConfig) -> list[RenderedSweep]
     lidar = config.effective_lidar
     caster = make_caster(mesh.vertices, mesh.faces, config.backend)
     bounds = mesh.bounds if config.cull else None
-    poses = sample_poses(config.poses, config.seed, iid, mesh.ground_z)
+    if config.pose_pool is None:
+        poses = sample_poses(config.poses, config.seed, iid, mesh.ground_z)
+    else:
+        poses = sample_pool_poses(config.pose_pool, config.poses.sweeps, config.seed, iid, mesh.ground_z, mesh.metres_per_unit)
     phases = instance_rng(config.seed, iid, "phase").uniform(0.0, 360.0, len(poses))
     rngs = [instance_rng(config.seed, iid, f"noise/{k}") if config.noise else None for k in range(len(poses))]
     scans = scan_sweeps(
@@ -56,7 +60,7 @@ def render_mesh(loaded: LoadedMesh, config: RenderConfig) -> list[RenderedSweep]
         lo, hi = mesh.bounds
         raise MeshError(
             f"{loaded.item.source}: all {len(scans)} sweeps have 0 points: the {lidar.name} sensor never hits the "
-            f"mesh (sensor {config.poses.range_min:g}-{config.poses.range_max:g} units away, its range "
+            f"mesh (sensor {min(p.range for p in poses):.3g}-{max(p.range for p in poses):.3g} units away, its range "
             f"{lidar.max_range_m / mesh.metres_per_unit:.3g} units; mesh of {len(mesh.faces)} faces within "
             f"{np.round(lo, 3).tolist()} to {np.round(hi, 3).tolist()}, {mesh.metres_per_unit:g} m per unit)"
         )

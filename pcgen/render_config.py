@@ -14,6 +14,7 @@ from pcgen.poses import PoseConfig
 
 if TYPE_CHECKING:
     from pcgen.lidar import LidarConfig
+    from pcgen.pose_pool import PosePool
 
 __all__ = ["RenderConfig"]
 
@@ -34,6 +35,9 @@ class RenderConfig:
     """Ray-casting back end: ``open3d`` (faster scene builds, the default) or ``embreex``; both Embree."""
     cull: bool = True
     """Cast only the beams that can reach the vehicle's bounding box (same output, faster)."""
+    pose_pool: PosePool | None = None
+    """Real viewpoints to draw the poses from (``--poses-like DIR``, :mod:`pcgen.pose_pool`) instead of the
+    ranges of ``poses`` (whose ``sweeps`` still applies); None: the sampled protocol."""
 
     def __post_init__(self) -> None:
         effective = self.lidar if self.noise else self.lidar.without_noise()
@@ -46,7 +50,7 @@ class RenderConfig:
 
     def to_dict(self) -> dict:
         """JSON-ready resolved config, saved in the manifest (its hash guards resume)."""
-        return {
+        out = {
             "lidar": self.effective_lidar.to_dict(),
             "lidar_config_hash": self.effective_lidar.config_hash(),
             "poses": dataclasses.asdict(self.poses),
@@ -55,3 +59,6 @@ class RenderConfig:
             "backend": self.backend,
             "cull": self.cull,
         }
+        if self.pose_pool is not None:  # only then: configs without a pool keep their hashes
+            out["pose_pool"] = self.pose_pool.to_dict()
+        return out

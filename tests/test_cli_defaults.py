@@ -241,7 +241,7 @@ PRESET_OVERRIDES: dict[tuple[str, str, str], tuple[type, str]] = {
 """Options whose default None leaves the preset's (or a resumed run's) value: (config, field)."""
 
 CLI_ONLY: dict[tuple[str, str], set[str]] = {
-    ("pcgen", "render"): {"meshes", "lidar", "poses", "dataset", "forward", "up", "verbose"},
+    ("pcgen", "render"): {"meshes", "lidar", "poses", "poses_like", "dataset", "forward", "up", "verbose"},
     ("pcgen", "sdf"): {"meshes", "dataset", "forward", "up", "verbose"},
     ("pcgen", "extract"): {"fmt", "verbose"},
     ("pcgen", "validate"): {"as_json"},
