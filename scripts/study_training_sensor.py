@@ -7,6 +7,11 @@ fit-sensor``), then reconstructs and scores the run's real vehicles with it exac
 stage does (same chosen sweeps, same per-sweep and stacked latents, same ground truth):
 
     python scripts/study_training_sensor.py --run out/apollo [--lidar kitti_fitted] [--mv-seed 0] [--out RUN/sensor_study]
+        [--poses-like REAL]
+
+With ``--poses-like REAL`` (a sweep folder, e.g. the run's ``real/sweeps_all`` or ``pcgen extract`` output)
+the training sweeps take their viewpoints from REAL's tracks (``pcgen render --poses-like``,
+:mod:`pcgen.pose_pool`) instead of the paper's protocol, in OUT/<lidar>_poses_like/.
 
 Writes OUT/<lidar>/ (sweeps, latents, mv, reconstruct, evaluate; with ``--mv-seed N`` other than the run's
 seed, the model and its scores in OUT/<lidar>/seed<N>/, the sweeps and latents shared) and prints the real
@@ -29,6 +34,7 @@ from mvdeepsdf.evaluation.scoring import evaluate
 from mvdeepsdf.fitting import FitJobConfig, run_fit_job
 from mvdeepsdf.setnet.train import train_mv
 from pcgen.job import render_dataset
+from pcgen.pose_pool import read_pose_pool
 from pipelines.context import RunContext, count_logger, eval_config, fitting_protocol, render_config
 from pipelines.presets import PipelineConfig
 from pipelines.stages import _mv_train_config
@@ -40,24 +46,28 @@ def main() -> None:
     ap.add_argument("--lidar", default="kitti_fitted", help="the training sensor (a preset or a sensor file)")
     ap.add_argument("--out", type=Path, default=None, help="default: RUN/sensor_study")
     ap.add_argument("--mv-seed", type=int, default=None, help="seed of MV-DeepSDF's training (default: the run's)")
+    ap.add_argument("--poses-like", default=None, help="draw the training poses from this sweep folder's tracks")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
 
     ctx = RunContext(PipelineConfig.from_dict(json.loads((args.run / "pipeline.json").read_text())), args.run)
-    data = (args.out or args.run / "sensor_study") / Path(args.lidar).stem
+    label = Path(args.lidar).stem + ("_poses_like" if args.poses_like else "")
+    data = (args.out or args.run / "sensor_study") / label
     seed = ctx.config.seed if args.mv_seed is None else args.mv_seed
     out = data if seed == ctx.config.seed else data / f"seed{seed}"
-    if args.lidar == ctx.definition.lidar:
+    if args.lidar == ctx.definition.lidar and not args.poses_like:
         sweeps, latents = ctx.path("sweeps", "waymo"), ctx.path("latents", "sweep")
     else:
         sweeps, latents = data / "sweeps", data / "latents"
         train = ctx.items("train")
-        render_dataset(train, render_config(ctx.definition, lidar=args.lidar), sweeps, workers=ctx.config.workers,
-                       splits={it.instance_id: "train" for it in train})
+        config = render_config(ctx.definition, lidar=args.lidar)
+        if args.poses_like:
+            config = dataclasses.replace(config, pose_pool=read_pose_pool(args.poses_like))
+        render_dataset(train, config, sweeps, workers=ctx.config.workers, splits={it.instance_id: "train" for it in train})
         run_fit_job(FitJobConfig(sweeps=sweeps, decoder=ctx.path("decoder"), out=latents,
                                  protocol=fitting_protocol(ctx), batch=ctx.config.fit_batch, seed=ctx.config.seed),
                     on_progress=count_logger("latents"))
-    name = f"mvdeepsdf_{Path(args.lidar).stem}" + ("" if out is data else f"_seed{seed}")
+    name = f"mvdeepsdf_{label}" + ("" if out is data else f"_seed{seed}")
     train_mv(sweeps, latents, ctx.path("decoder", "latents"), out / "mv",
              dataclasses.replace(_mv_train_config(ctx, "full"), seed=seed), device=ctx.config.device, resume=True)
     real = ctx.path("real")
