@@ -45,7 +45,7 @@ def demo(
 @app.command()
 def run(
     out: Annotated[Path, typer.Option("--out", help="Run folder: every stage's outputs, pipeline.json, report/.")],
-    preset: Annotated[str, typer.Option(help="Pipeline preset: ci (minutes on 2 cores), cpu (about an hour on 2 cores), apollo (real CAD cars, about 1.5 hours), paper (GPU).")] = "ci",
+    preset: Annotated[str, typer.Option(help="Pipeline preset: ci (minutes on 2 cores), cpu (about an hour on 2 cores), apollo (real CAD cars, about an hour), paper (GPU).")] = "ci",
     until: Annotated[Optional[str], typer.Option(help="Stop after this stage (split, render, meshes, sdf, decoder, latents, train_mv, reconstruct, evaluate, studies, real, report).")] = None,
     dataset: Annotated[Optional[str], typer.Option(help="Dataset definition (name or .toml) instead of the preset's.")] = None,
     device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda (default: the preset's).")] = None,
