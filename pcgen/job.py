@@ -97,13 +97,21 @@ def _render_job(config: RenderConfig) -> InstanceJob:
     """The render job of ``config`` (what :func:`render_dataset` runs)."""
     def expectations(sources: list[dict]) -> dict:
         mpus = [s["metres_per_unit"] for s in sources]
-        return {
+        out = {
             "sweeps_per_instance": config.poses.sweeps,
             "range": [config.poses.range_min, config.poses.range_max],
             "height": [config.poses.height_min, config.poses.height_max],
             "one_side": True,
             "points_bound": points_bound(config, min(mpus) if mpus else 1.0),
         }
+        if config.pose_pool is not None and mpus:
+            # Poses from real tracks: their metric ranges and heights over the vehicles' scales, on any side.
+            poses = [p for track in config.pose_pool.tracks for p in track]
+            lo, hi = min(mpus), max(mpus)
+            out.update(range=[min(p[1] for p in poses) / hi, max(p[1] for p in poses) / lo],
+                       height=[min(p[2] for p in poses) / hi, max(p[2] for p in poses) / lo])
+            del out["one_side"]
+        return out
 
     def totals(out: Location, manifest: Manifest) -> dict:
         return {"sweeps": sum(s.rows for s in manifest.shards), "points": sum_int_column(out, manifest, "num_points")}

@@ -89,6 +89,7 @@ def test_render_poses_like_a_folder(tmp_path):
         track = [t for t in pool.tracks if all(any(np.allclose(m, p, rtol=1e-5, atol=1e-4) for p in t) for m in metric)]
         assert track, f"{iid}: its poses {metric} are not all from one track of the pool"
     assert "pose_pool" not in RenderConfig(lidar=load_preset("kitti")).to_dict()
+    assert "rows.pose_range" in _pcgen("validate", out)  # the pool's ranges and heights, on any side: exit 0
 
 
 def test_poses_like_errors(tmp_path):
@@ -117,3 +118,4 @@ def test_poses_like_two_real_kitti_tracks(tmp_path):
     real_az = {round(r["azimuth_deg"], 3) for r in _rows(real)}
     rendered = _rows(out)
     assert len(rendered) == 24 and {round(r["azimuth_deg"], 3) for r in rendered} <= real_az
+    _pcgen("validate", out)
