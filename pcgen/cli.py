@@ -220,7 +220,7 @@ def render(
     ctx: typer.Context,
     out: Annotated[str, typer.Option("--out", help="Output folder (or s3://bucket/prefix) for shards and manifest.json.")],
     meshes: MeshesOpt = MESHES,
-    lidar: Annotated[str, typer.Option(help="Sensor: waymo, kitti, kitti_fitted, vdc, or a .toml/.json/.yaml file.")] = "waymo",
+    lidar: Annotated[str, typer.Option(help="Sensor: waymo, kitti, kitti_fitted, kitti_learned, vdc, or a .toml/.json/.yaml file.")] = "waymo",
     poses: Annotated[Optional[str], typer.Option("--poses", help="Pose replay: a sweep folder (e.g. pcgen extract output); one sweep per row, the sensor at the row's sensor_origin and scale (metres_per_unit), keeping its instance_id, sweep_index, frame_id and track_id. --meshes is then one mesh for every vehicle, or a folder of <instance_id>.ply/.obj; --sweeps, the pose ranges, --real-length and --units do not apply (exit 2 when given).")] = None,
     poses_like: Annotated[Optional[str], typer.Option("--poses-like", help="Draw the poses from a sweep folder's viewpoints (e.g. pcgen extract output of a driving log): each vehicle takes one of its tracks and --sweeps of that track's sensor positions, at the same metric range and height (pcgen/pose_pool.py); the pose ranges do not apply.")] = None,
     sweeps: Annotated[int, typer.Option(min=1, help="Sweeps per vehicle.")] = config_default(PoseConfig, "sweeps"),
