@@ -86,4 +86,12 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from data_manifests.opener import DatasetError
+    from pcgen.lidar import SensorConfigError
+    from pcgen.meshes.sources import MeshError
+    from pcgen.pose_pool import PosePoolError
+
+    try:
+        main()
+    except (DatasetError, MeshError, SensorConfigError, PosePoolError, FileNotFoundError) as exc:
+        raise SystemExit(f"error: {exc}") from None  # e.g. MVDEEPSDF_DATA unset: the run's mesh source names it
