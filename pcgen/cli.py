@@ -190,12 +190,8 @@ def _given(ctx: typer.Context, name: str) -> bool:
     return source is not None and source.name in ("COMMANDLINE", "ENVIRONMENT")
 
 
-POSES_LIKE_UNUSED = {
-    "range_min": "the poses are drawn from the folder's sweeps",
-    "range_max": "the poses are drawn from the folder's sweeps",
-    "height_min": "the poses are drawn from the folder's sweeps",
-    "height_max": "the poses are drawn from the folder's sweeps",
-}
+POSES_LIKE_UNUSED = dict.fromkeys(("range_min", "range_max", "height_min", "height_max"),
+                                  "the poses are drawn from the folder's sweeps")
 """``render`` options that do not apply with ``--poses-like`` (given explicitly: exit 2), and why."""
 
 

@@ -104,12 +104,8 @@ def _render_job(config: RenderConfig) -> InstanceJob:
             "one_side": True,
             "points_bound": points_bound(config, min(mpus) if mpus else 1.0),
         }
-        if config.pose_pool is not None and mpus:
-            # Poses from real tracks: their metric ranges and heights over the vehicles' scales, on any side.
-            poses = [p for track in config.pose_pool.tracks for p in track]
-            lo, hi = min(mpus), max(mpus)
-            out.update(range=[min(p[1] for p in poses) / hi, max(p[1] for p in poses) / lo],
-                       height=[min(p[2] for p in poses) / hi, max(p[2] for p in poses) / lo])
+        if config.pose_pool is not None and mpus:  # poses from real tracks: their ranges and heights, on any side
+            out.update(config.pose_pool.expectations(mpus))
             del out["one_side"]
         return out
 

@@ -52,6 +52,14 @@ class PosePool:
     def poses(self) -> int:
         return sum(len(t) for t in self.tracks)
 
+    def expectations(self, metres_per_unit: list[float]) -> dict[str, list[float]]:
+        """What ``pcgen validate`` holds a render of vehicles at these scales to: the pool's ranges and heights in
+        canonical units (``range``, ``height``: [lowest / largest scale, highest / smallest scale])."""
+        poses = [p for track in self.tracks for p in track]
+        lo, hi = min(metres_per_unit), max(metres_per_unit)
+        return {"range": [min(p[1] for p in poses) / hi, max(p[1] for p in poses) / lo],
+                "height": [min(p[2] for p in poses) / hi, max(p[2] for p in poses) / lo]}
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (the render config's ``pose_pool``): the source, counts and every pose."""
         return {"source": self.source, "track_count": len(self.tracks), "poses": self.poses,
@@ -103,11 +111,5 @@ def sample_pool_poses(pool: PosePool, sweeps: int, seed: int, instance_id: str, 
         picks = np.sort(rng.choice(len(track), size=sweeps, replace=False))
     else:
         picks = np.sort(rng.integers(len(track), size=sweeps))
-    poses = []
-    for k in picks:
-        az, range_m, height_m = track[int(k)]
-        r, h = range_m / metres_per_unit, height_m / metres_per_unit
-        rad = np.deg2rad(az)
-        origin = np.array([r * np.cos(rad), r * np.sin(rad), ground_z + h])
-        poses.append(SensorPose(azimuth_deg=float(az), range=float(r), height=float(h), origin=origin))
-    return poses
+    return [SensorPose.at(az, range_m / metres_per_unit, height_m / metres_per_unit, ground_z)
+            for az, range_m, height_m in (track[int(k)] for k in picks)]

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import numpy as np
 
-# numpy is imported by sample_poses: the command line reads PoseConfig's defaults at start-up.
+# numpy is imported by SensorPose.at: the command line reads PoseConfig's defaults at start-up.
 
 __all__ = ["PoseConfig", "SensorPose", "sample_poses"]
 
@@ -56,14 +56,21 @@ class SensorPose:
     origin: np.ndarray
     """(3,) float64 sensor position in the canonical frame."""
 
+    @classmethod
+    def at(cls, azimuth_deg: float, range: float, height: float, ground_z: float) -> SensorPose:
+        """The pose at that azimuth (degrees), horizontal distance and height above the ground plane ``ground_z``."""
+        import numpy as np
+
+        rad = np.deg2rad(azimuth_deg)
+        origin = np.array([range * np.cos(rad), range * np.sin(rad), ground_z + height])
+        return cls(azimuth_deg=float(azimuth_deg), range=float(range), height=float(height), origin=origin)
+
 
 def sample_poses(config: PoseConfig, seed: int, instance_id: str, ground_z: float) -> list[SensorPose]:
     """``config.sweeps`` poses on one random side of the vehicle; deterministic in (seed, instance_id).
 
     ``ground_z`` is the ground plane height in the canonical frame (the mesh's minimum z).
     """
-    import numpy as np
-
     from pcgen.seeding import instance_rng
 
     rng = instance_rng(seed, instance_id, "poses")
@@ -71,9 +78,4 @@ def sample_poses(config: PoseConfig, seed: int, instance_id: str, ground_z: floa
     theta = side * rng.uniform(0.0, 180.0, config.sweeps)
     r = rng.uniform(config.range_min, config.range_max, config.sweeps)
     h = rng.uniform(config.height_min, config.height_max, config.sweeps)
-    poses = []
-    for t, rr, hh in zip(theta, r, h):
-        rad = np.deg2rad(t)
-        origin = np.array([rr * np.cos(rad), rr * np.sin(rad), ground_z + hh])
-        poses.append(SensorPose(azimuth_deg=float(t), range=float(rr), height=float(hh), origin=origin))
-    return poses
+    return [SensorPose.at(t, rr, hh, ground_z) for t, rr, hh in zip(theta, r, h)]
