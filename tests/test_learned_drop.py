@@ -22,7 +22,7 @@ def test_neighbour_fraction_matches_the_loop():
     for trial in range(20):
         cells = rng.choice(beams * columns, size=rng.integers(1, beams * columns), replace=False)
         rank, column = cells // columns, cells % columns
-        visible = rng.random(len(cells)) < 0.7
+        visible = rng.random(len(cells)) < (0.7 if trial else 0.0)  # trial 0: every return hidden
         fast = neighbour_fraction(rank, column, visible, columns)
         slow = neighbour_fraction_reference(rank, column, visible, columns, beams)
         np.testing.assert_array_equal(fast, slow)
@@ -128,6 +128,23 @@ def test_learned_drop_uses_the_features():
     height = (culled.points[:, 2] - bounds[0, 2]) / (bounds[1, 2] - bounds[0, 2])
     assert len(culled) > 50 and height.max() <= 0.56  # keep probability 0.02 at 0.55
     assert (((plain.points[:, 2] - bounds[0, 2]) / 0.6) > 0.55).sum() > 50  # there were returns up there
+
+
+def test_learned_drop_on_a_sweep_hidden_entirely():
+    """A sweep whose every return something hides (pose replay behind a wall): no returns, all counted hidden.
+
+    The neighbour feature then has no visible beam to look up; it used to index an empty array and fail the vehicle.
+    """
+    from pcgen.scan import scan_sweeps
+
+    caster, bounds = _box_caster()
+    lidar = dataclasses.replace(load_preset("kitti"), drop=DropModel(learned=LearnedDrop(bias=40.0)))  # keeps all
+    origin = np.array([-4.0, 1.0, 0.5])
+    open_view, walled = scan_sweeps(caster, lidar, [origin, origin], [3.0, 3.0], 2.0,
+                                    [np.random.default_rng(1), np.random.default_rng(1)], bounds,
+                                    hiders=[None, lambda ring, column, r: np.ones(len(ring), bool)])
+    assert len(open_view) > 50
+    assert len(walled) == 0 and walled.hidden == len(open_view)
 
 
 # -- fit-sensor recovers a known learned drop -------------------------------------------------------------

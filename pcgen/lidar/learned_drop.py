@@ -90,6 +90,8 @@ def neighbour_fraction(rank: np.ndarray, column: np.ndarray, visible: np.ndarray
     if n == 0:
         return np.zeros(0)
     keys = np.sort(rank[visible] * columns + column[visible])
+    if len(keys) == 0:  # every return hidden: no beam has a visible neighbour
+        return np.zeros(n)
     count = np.zeros(n, np.int64)
     span = range(-NEIGHBOURHOOD, NEIGHBOURHOOD + 1)
     for dr in span:
