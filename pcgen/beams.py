@@ -88,7 +88,7 @@ def visible_window(
     last = int(np.ceil((centre + hi - phase) / step)) + 1
     if last - first + 1 >= lidar.columns:
         return rings, all_columns
-    columns = np.unique(np.arange(first, last + 1) % lidar.columns)
+    columns = np.sort(np.arange(first, last + 1) % lidar.columns)  # distinct (fewer than `columns`): np.unique's values
     return rings, columns
 
 

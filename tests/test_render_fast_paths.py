@@ -123,7 +123,8 @@ from pcgen.render import RenderConfig, render_mesh, sweeps_to_table
 loaded = load_mesh(resolve_meshes(sys.argv[1])[0])
 config = RenderConfig(lidar=load_preset("waymo"), poses=PoseConfig(sweeps=2))
 table = sweeps_to_table(loaded, render_mesh(loaded, config), config, "all")
-before = sorted(m for m in sys.modules if m.split(".")[0] in ("open3d", "trimesh", "pandas", "scipy", "dash", "plotly"))
+before = sorted(m for m in sys.modules if m.split(".")[0] in ("open3d", "trimesh", "pandas", "scipy", "dash", "plotly")
+                or m == "numpy.ma")  # numpy.ma: 11 ms, imported by np.unique and np.median
 import open3d  # the whole package still imports after its core was loaded alone
 scene = open3d.t.geometry.RaycastingScene()
 assert type(scene) is type(make_caster(np.eye(3), np.array([[0, 1, 2]]))._scene)
@@ -131,7 +132,7 @@ print(json.dumps({"before": before, "rows": table.num_rows, "visualization": "op
 """
 
 
-def test_rendering_a_ply_file_loads_no_trimesh_pandas_or_open3d_visualisation(tmp_path):
+def test_rendering_a_ply_file_loads_no_trimesh_pandas_numpy_ma_or_open3d_visualisation(tmp_path):
     path = tmp_path / "car.ply"
     path.write_bytes(trimesh.creation.box(extents=(4.5, 1.8, 1.5)).subdivide().export(file_type="ply"))
     run = subprocess.run([sys.executable, "-c", _FRESH, str(path)], capture_output=True, text=True, cwd=ROOT)
