@@ -50,7 +50,7 @@ from pipelines.context import (
     training_processes,
 )
 from pipelines.presets import PipelineConfig
-from pipelines.torchrun import train_under_torchrun
+from pipelines.torchrun import train_side_by_side, train_under_torchrun
 
 __all__ = [
     "Stage",
@@ -332,9 +332,16 @@ def _mv_run(ctx: RunContext) -> dict[str, Any]:
                         "latents": str(ctx.path("latents", spec["latents"])), "targets": str(ctx.path("decoder", "latents")),
                         "run": str(ctx.path("mv", method)), "config": _mv_train_config(ctx, spec["variant"]).to_dict(),
                         "device": ctx.config.device, "resume": True}
-    if training_processes(ctx) > 1:  # one torchrun launch trains every model
-        results = train_under_torchrun("train_mv", list(jobs.values()), training_processes(ctx), ctx.path(LAUNCH_DIR),
-                                       ctx.config.threads)
+    processes = training_processes(ctx)
+    if processes > 1:
+        # One vehicle per batch cannot use a second rank (it would idle in every step): the models then train
+        # side by side, each alone in one process (the same bits as here); else one torchrun launch trains them all.
+        from mvdeepsdf.runtime.runs import resolve_device
+
+        batch = max(job["config"]["batch_vehicles"] for job in jobs.values())
+        side_by_side = batch < processes and resolve_device(ctx.config.device).type == "cpu"
+        launch = train_side_by_side if side_by_side else train_under_torchrun
+        results = launch("train_mv", list(jobs.values()), processes, ctx.path(LAUNCH_DIR), ctx.config.threads)
         return {method: r for method, r in zip(jobs, results) if r}
     out = {}
     for method, job in jobs.items():

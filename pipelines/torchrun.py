@@ -9,6 +9,11 @@ config of each; the MV-DeepSDF stage has one per model) to a JSON file and start
 the run folders and a small result file the stage reads back. The run folder is the one an
 in-process run writes, so stage hashes, resume and the later stages do not change; the weights
 equal an in-process run's up to the order of float sums (tests/test_distributed.py).
+
+Jobs that cannot use a second rank (MV-DeepSDF models with one vehicle per batch, the presets' setting:
+the other ranks would only idle and wait in every step) train side by side instead
+(:func:`train_side_by_side`): ``N`` plain processes running the same :func:`main`, each training its
+share of the models alone, with the weights of an in-process run bit for bit.
 """
 
 from __future__ import annotations
@@ -23,11 +28,13 @@ from typing import Any
 
 from data_manifests import write_json_atomic
 
-__all__ = ["train_under_torchrun", "main"]
+__all__ = ["train_under_torchrun", "train_side_by_side", "main"]
 
 log = logging.getLogger("pipelines.torchrun")  # not __name__: that is "__main__" under -m
 
 _JOBS = ("decoder", "mv")
+_RANK_ENV = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE", "GROUP_RANK", "ROLE_RANK", "MASTER_ADDR", "MASTER_PORT")
+"""What torchrun tells its ranks; a side-by-side process must not see it."""
 
 
 def train_under_torchrun(
@@ -71,6 +78,50 @@ def train_under_torchrun(
     return json.loads(result_path.read_text(encoding="utf-8"))
 
 
+def train_side_by_side(
+    name: str, jobs: list[dict[str, Any]], processes: int, work_dir: Path, threads: int = 0,
+) -> list[dict[str, Any]]:
+    """Run independent training jobs in ``processes`` single processes at once; returns their results in order.
+
+    For jobs that cannot use more than one rank: process ``p`` trains jobs ``p, p + N, ...`` one after the
+    other, without torchrun, on ``threads`` torch threads (0: one, what torchrun gives each rank), so every
+    job's run folder is what training it alone in one process writes. ``jobs`` and ``work_dir`` as for
+    :func:`train_under_torchrun` (the job files are ``WORK/<name>.<p>.json``).
+
+    Raises:
+        RuntimeError: a process exited with an error (after the others finished; their output went to this
+            process's stderr).
+    """
+    bad = [j.get("job") for j in jobs if j.get("job") not in _JOBS]
+    if bad:
+        raise ValueError(f"job must be one of {_JOBS}, got {bad[0]!r}")
+    if processes < 1:
+        raise ValueError(f"processes must be >= 1, got {processes}")
+    work_dir.mkdir(parents=True, exist_ok=True)
+    env = {k: v for k, v in os.environ.items() if k not in _RANK_ENV}  # each process alone, even inside a torchrun
+    env["OMP_NUM_THREADS"] = str(threads if threads > 0 else 1)
+    shares = [list(range(p, len(jobs), processes)) for p in range(min(processes, len(jobs)))]
+    running = []
+    for p, share in enumerate(shares):
+        spec_path, result_path = work_dir / f"{name}.{p}.json", work_dir / f"{name}.{p}.result.json"
+        result_path.unlink(missing_ok=True)
+        write_json_atomic(spec_path, {"jobs": [jobs[i] for i in share], "threads": threads or 1, "result": str(result_path),
+                                      "label": f"process {p + 1}/{len(shares)}"}, allow_nan=True)
+        running.append((spec_path, result_path, subprocess.Popen([sys.executable, "-m", "pipelines.torchrun", str(spec_path)],
+                                                                 env=env)))
+    log.info("%s: %d jobs side by side in %d processes", name, len(jobs), len(shares))
+    codes = [proc.wait() for _, _, proc in running]
+    failed = [f"{spec} (exit code {code})" for (spec, result, _), code in zip(running, codes) if code != 0 or not result.is_file()]
+    if failed:
+        raise RuntimeError(f"{len(failed)} of {len(running)} training processes failed; see their output above (job specs: "
+                           f"{', '.join(failed)})")
+    results: list[dict[str, Any]] = [{} for _ in jobs]
+    for share, (_, result_path, _) in zip(shares, running):
+        for i, result in zip(share, json.loads(result_path.read_text(encoding="utf-8"))):
+            results[i] = result
+    return results
+
+
 def _train(spec: dict[str, Any]) -> dict[str, Any]:
     """This rank's part of one job; the result every rank computes (rank 0's is written)."""
     if spec["job"] == "decoder":
@@ -99,7 +150,7 @@ def _train(spec: dict[str, Any]) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """One rank (started by torchrun): ``python -m pipelines.torchrun SPEC``."""
+    """One rank (started by torchrun), or one process of :func:`train_side_by_side`: ``python -m pipelines.torchrun SPEC``."""
     from mvdeepsdf.runtime import distributed
 
     args = sys.argv[1:] if argv is None else argv
@@ -108,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     spec = json.loads(Path(args[0]).read_text(encoding="utf-8"))
     rank = int(os.environ.get("RANK", "0"))
-    logging.basicConfig(level=logging.WARNING, format=f"%(asctime)s rank {rank} %(levelname)s %(name)s: %(message)s",
+    label = spec.get("label", f"rank {rank}")
+    logging.basicConfig(level=logging.WARNING, format=f"%(asctime)s {label} %(levelname)s %(name)s: %(message)s",
                         datefmt="%H:%M:%S")
     logging.getLogger("pipelines").setLevel(logging.INFO if rank == 0 else logging.WARNING)
     if spec.get("threads"):

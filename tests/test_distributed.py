@@ -258,3 +258,29 @@ def test_set_dataset_ranks_read_disjoint_shards(sets):  # noqa: F811
     assert not set(ids[0]) & set(ids[1]) and sorted(ids[0] + ids[1]) == [f"car{i}" for i in range(6)]
     with pytest.raises(ValueError, match="rank 2"):
         SweepSetDataset(sets / "sweeps", sets / "sweep_latents", None, rank=2, world_size=2)
+
+
+def test_side_by_side_training_equals_one_process_bit_for_bit(sets, tmp_path):  # noqa: F811
+    """The pipeline's MV-DeepSDF models with one vehicle per batch train in plain processes at once
+    (pipelines.torchrun.train_side_by_side): each run folder is what training that model alone here writes."""
+    from pipelines.torchrun import train_side_by_side
+
+    configs = [dataclasses.replace(mv_config(), batch_vehicles=1, seed=seed) for seed in (0, 1, 2)]
+    jobs = [{"job": "mv", "sweeps": str(sets / "sweeps"), "latents": str(sets / "sweep_latents"),
+             "targets": str(sets / "targets"), "run": str(tmp_path / f"side{i}"), "config": c.to_dict(), "device": "cpu",
+             "resume": True} for i, c in enumerate(configs)]
+    results = train_side_by_side("train_mv", jobs, 2, tmp_path / "launch", threads=1)
+    assert json.loads((tmp_path / "launch" / "train_mv.1.json").read_text())["jobs"] == [jobs[1]]  # 0, 2 | 1
+    assert len({r["train_loss"] for r in results}) == 3  # the seeds' data orders differ: the order check below bites
+    for i, config in enumerate(configs):
+        history = train_mv(sets / "sweeps", sets / "sweep_latents", sets / "targets", tmp_path / f"one{i}", config)
+        assert results[i] == {"train_loss": history[-1].train_loss, "vehicles": history[-1].vehicles}, f"result {i}"
+        a, b = load_mv_model(tmp_path / f"one{i}").state_dict(), load_mv_model(tmp_path / f"side{i}").state_dict()
+        assert all(torch.equal(a[k], b[k]) for k in a), f"model {i}"
+        for column in ("train_loss", "val_loss", "lr", "vehicles"):  # all but the seconds
+            assert _losses(tmp_path / f"one{i}" / "metrics.csv", column) == _losses(tmp_path / f"side{i}" / "metrics.csv", column)
+
+    broken = [dict(jobs[0], run=str(tmp_path / "again")), dict(jobs[1], sweeps=str(tmp_path / "missing"))]
+    with pytest.raises(RuntimeError, match=r"1 of 2 training processes failed.*train_mv\.1\.json"):
+        train_side_by_side("train_mv", broken, 2, tmp_path / "launch", threads=1)
+    assert (tmp_path / "again" / "model.pt").is_file()  # the other process finished its model

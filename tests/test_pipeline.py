@@ -130,7 +130,9 @@ def test_an_interrupted_stage_resumes_in_place(run, tmp_path):
 
 @pytest.mark.slow
 def test_training_stages_under_torchrun(run, tmp_path):
-    """--train-processes 2: the decoder and every MV-DeepSDF model trained by two gloo ranks equal the in-process ones."""
+    """--train-processes 2: the decoder trained by two gloo ranks equals the in-process one; the MV-DeepSDF
+    models (one vehicle per batch: a second rank would idle) train side by side in two processes, on the new
+    decoder's latents (so within the decoder's tolerance; bit for bit on the same inputs: tests/test_distributed.py)."""
     from mvdeepsdf.decoder.checkpoint import load_decoder
     from mvdeepsdf.setnet.train import load_mv_model
 
@@ -155,7 +157,9 @@ def test_training_stages_under_torchrun(run, tmp_path):
             diff = float((b - a).norm())
             bound = 1e-3 * float(a.norm()) + 1e-6 * a.numel() ** 0.5
             assert diff <= bound, f"{name}: ||two ranks - one|| = {diff:.3e} > {bound:.3e} (worst element {float((b - a).abs().max()):.3e})"
-    assert (copy / ".torchrun" / "train_mv.json").is_file()
+    assert (copy / ".torchrun" / "decoder.json").is_file()
+    shares = [[job["run"] for job in json.loads((copy / ".torchrun" / f"train_mv.{p}.json").read_text())["jobs"]] for p in (0, 1)]
+    assert shares == [[str(copy / "mv" / m) for m in METHODS[3:][p::2]] for p in (0, 1)]
 
 
 @pytest.mark.slow
