@@ -157,10 +157,11 @@ PIPELINE_PRESETS: dict[str, PipelineConfig] = {
     ),
     # 48 vehicles, the CPU decoder with its training preset's 1000 epochs (2.5 s each for 36 shapes at 6 x 128
     # on one core), 588 latents to fit and 528 meshes to make. Both cores without threads that wait on each
-    # other: the decoder and MV-DeepSDF train on two torchrun ranks of one thread (1.4x on a quiet VM, 0.9x
-    # on a busy one, where two threads lose 0.6x), and the latents and meshes are made in two processes of
-    # one thread (torch_workers: the same bits as one process). Estimated about 55 minutes on a quiet 2-core
-    # VM, about 100 on a busy one (docs/benchmarks.md, "Where the cpu pipeline's time goes").
+    # other: the decoder trains on two torchrun ranks of one thread (1.4x on a quiet VM, 0.9x on a busy one,
+    # where two threads lose 0.6x), the five MV-DeepSDF models side by side in two processes, and the latents
+    # and meshes are made in two processes of one thread (torch_workers: the same bits as one process).
+    # 52.5 minutes on the 2-core VM on 2026-12-21, before MV-DeepSDF trained side by side (-3.9 min);
+    # about 100 on a busy one (docs/benchmarks.md, "Where the cpu pipeline's time goes").
     # MV-DeepSDF starts at the mean-latent baseline (mv_head_init): with 36 training vehicles the paper's
     # default initialisation never learns to pass the sweep latents through (docs/benchmarks.md).
     "cpu": PipelineConfig(
@@ -172,7 +173,8 @@ PIPELINE_PRESETS: dict[str, PipelineConfig] = {
     # Real shapes: the cpu preset's models on the 79 ApolloCar3D CAD cars (63 train, 16 test). These meshes are
     # open, so the SDF signs of each training car are checked by a flood fill and the cars that fail it (5 of 79
     # at 1 %) are left out of the decoder's training. Fewer decoder epochs (63 shapes, 16 steps an epoch) and
-    # no studies keep it near an hour on 2 cores (58 min with --real, 2026-12-21).
+    # no studies keep it near an hour on 2 cores (58 min with --real, 2026-12-21; MV-DeepSDF's 5.6 of them
+    # since run side by side in the two torch_workers processes, the same weights).
     "apollo": PipelineConfig(
         name="apollo", dataset="apollo_cars", sdf_samples=100_000, sdf_sign_check=0.01, decoder_preset="cpu",
         decoder_epochs=600, mv_epochs=40, mv_lr=3e-4, mv_feature_size=512, mv_first_width=128, mv_points=256,

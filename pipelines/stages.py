@@ -332,16 +332,13 @@ def _mv_run(ctx: RunContext) -> dict[str, Any]:
                         "latents": str(ctx.path("latents", spec["latents"])), "targets": str(ctx.path("decoder", "latents")),
                         "run": str(ctx.path("mv", method)), "config": _mv_train_config(ctx, spec["variant"]).to_dict(),
                         "device": ctx.config.device, "resume": True}
-    processes = training_processes(ctx)
-    if processes > 1:
-        # One vehicle per batch cannot use a second rank (it would idle in every step): the models then train
-        # side by side, each alone in one process (the same bits as here); else one torchrun launch trains them all.
-        from mvdeepsdf.runtime.runs import resolve_device
-
-        batch = max(job["config"]["batch_vehicles"] for job in jobs.values())
-        side_by_side = batch < processes and resolve_device(ctx.config.device).type == "cpu"
-        launch = train_side_by_side if side_by_side else train_under_torchrun
-        results = launch("train_mv", list(jobs.values()), processes, ctx.path(LAUNCH_DIR), ctx.config.threads)
+    ranks, side = training_processes(ctx), _mv_side_by_side(ctx)
+    batch = max(job["config"]["batch_vehicles"] for job in jobs.values())
+    if ranks > 1 and batch >= ranks:  # data-parallel: one torchrun launch trains every model on all ranks
+        results = train_under_torchrun("train_mv", list(jobs.values()), ranks, ctx.path(LAUNCH_DIR), ctx.config.threads)
+        return {method: r for method, r in zip(jobs, results) if r}
+    if side > 1:  # a batch too small for the ranks (a rank would idle in every step): one model per process
+        results = train_side_by_side("train_mv", list(jobs.values()), side, ctx.path(LAUNCH_DIR), ctx.config.threads)
         return {method: r for method, r in zip(jobs, results) if r}
     out = {}
     for method, job in jobs.items():
@@ -357,6 +354,16 @@ def _mv_run(ctx: RunContext) -> dict[str, Any]:
         if history:
             out[method] = {"train_loss": history[-1].train_loss, "vehicles": history[-1].vehicles}
     return out
+
+
+def _mv_side_by_side(ctx: RunContext) -> int:
+    """Processes training MV-DeepSDF models side by side: on the CPU ``train_processes`` or ``torch_workers``,
+    whichever is more (each model alone in a process of one thread: the weights of ``threads = 1`` here)."""
+    from mvdeepsdf.runtime.runs import resolve_device
+
+    if resolve_device(ctx.config.device).type != "cpu":
+        return 1
+    return max(training_processes(ctx), torch_workers(ctx))
 
 
 def _mv_check(ctx: RunContext) -> None:

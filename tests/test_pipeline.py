@@ -207,22 +207,27 @@ def test_real_stage_on_two_kitti_tracks(run, tmp_path):
 
 @pytest.mark.slow
 def test_torch_workers_fit_and_mesh_the_same(run, tmp_path):
-    """torch_workers = 2 fits the latents and makes the meshes in two processes: the latents shards and the
-    mesh files of one process (threads = 1), and the same results."""
+    """torch_workers = 2 fits the latents, trains the MV-DeepSDF models (side by side) and makes the meshes
+    in two processes: the latents shards, model weights and mesh files of one process (threads = 1), and
+    the same results."""
     from conftest import shard_digests
+    from mvdeepsdf.setnet.train import load_mv_model
 
     config, out, _ = run
     copy = tmp_path / "run"
     shutil.copytree(out, copy)
-    (copy / "stages" / "latents.json").unlink()
-    shutil.rmtree(copy / "latents")
-    for stage in ("reconstruct", "evaluate"):
+    for stage in ("latents", "train_mv", "reconstruct", "evaluate"):
         (copy / "stages" / f"{stage}.json").unlink()
-    shutil.rmtree(copy / "reconstruct")
+    for folder in ("latents", "mv", "reconstruct"):
+        shutil.rmtree(copy / folder)
     result = run_pipeline(dataclasses.replace(config, torch_workers=2), copy, until="evaluate")
-    assert result.ran == ("latents", "reconstruct", "evaluate")  # torch_workers is in no stage's hash
+    assert result.ran == ("latents", "train_mv", "reconstruct", "evaluate")  # torch_workers is in no stage's hash
     for name in ("sweep", "stacked", "vdc_sweep"):
         assert shard_digests(copy / "latents" / name) == shard_digests(out / "latents" / name), name
+    assert (copy / ".torchrun" / "train_mv.1.json").is_file()
+    for m in METHODS[3:]:
+        one, two = load_mv_model(out / "mv" / m).state_dict(), load_mv_model(copy / "mv" / m).state_dict()
+        assert all(torch.equal(one[k], two[k]) for k in one), m
     meshes = sorted(p.relative_to(out) for p in (out / "reconstruct").rglob("*.ply"))
     assert meshes and meshes == sorted(p.relative_to(copy) for p in (copy / "reconstruct").rglob("*.ply"))
     for m in meshes:
@@ -341,12 +346,16 @@ def test_cpu_ranks_and_workers_on_a_gpu(monkeypatch, tmp_path):
     import mvdeepsdf.runtime.runs as runs
     from pipelines.context import RunContext, open_workers, torch_workers, training_processes
 
+    from pipelines.stages import _mv_side_by_side
+
     cpu = RunContext(pipeline_preset("cpu", device="cpu"), tmp_path)
-    assert (training_processes(cpu), torch_workers(cpu)) == (2, 2)
+    assert (training_processes(cpu), torch_workers(cpu), _mv_side_by_side(cpu)) == (2, 2, 2)
+    assert _mv_side_by_side(RunContext(pipeline_preset("apollo", device="cpu"), tmp_path)) == 2  # its torch_workers
+    assert _mv_side_by_side(RunContext(pipeline_preset("ci", device="cpu"), tmp_path)) == 1
     monkeypatch.setattr(runs, "resolve_device", lambda device="auto": torch.device("cuda"))
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     gpu = RunContext(pipeline_preset("cpu"), tmp_path)
-    assert (training_processes(gpu), torch_workers(gpu), open_workers(gpu.config)) == (1, 1, None)
+    assert (training_processes(gpu), torch_workers(gpu), open_workers(gpu.config), _mv_side_by_side(gpu)) == (1, 1, None, 1)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 4)
     assert training_processes(gpu) == 2
 
