@@ -334,7 +334,7 @@ def _mv_run(ctx: RunContext) -> dict[str, Any]:
                         "device": ctx.config.device, "resume": True}
     ranks, side = training_processes(ctx), _mv_side_by_side(ctx)
     batch = max(job["config"]["batch_vehicles"] for job in jobs.values())
-    if ranks > 1 and batch >= ranks:  # data-parallel: one torchrun launch trains every model on all ranks
+    if ranks > 1 and (batch >= ranks or side <= 1):  # one torchrun launch trains every model on all ranks (CUDA: always)
         results = train_under_torchrun("train_mv", list(jobs.values()), ranks, ctx.path(LAUNCH_DIR), ctx.config.threads)
         return {method: r for method, r in zip(jobs, results) if r}
     if side > 1:  # a batch too small for the ranks (a rank would idle in every step): one model per process

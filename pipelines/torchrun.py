@@ -102,15 +102,22 @@ def train_side_by_side(
     env["OMP_NUM_THREADS"] = str(threads if threads > 0 else 1)
     shares = [list(range(p, len(jobs), processes)) for p in range(min(processes, len(jobs)))]
     running = []
-    for p, share in enumerate(shares):
-        spec_path, result_path = work_dir / f"{name}.{p}.json", work_dir / f"{name}.{p}.result.json"
-        result_path.unlink(missing_ok=True)
-        write_json_atomic(spec_path, {"jobs": [jobs[i] for i in share], "threads": threads or 1, "result": str(result_path),
-                                      "label": f"process {p + 1}/{len(shares)}"}, allow_nan=True)
-        running.append((spec_path, result_path, subprocess.Popen([sys.executable, "-m", "pipelines.torchrun", str(spec_path)],
-                                                                 env=env)))
-    log.info("%s: %d jobs side by side in %d processes", name, len(jobs), len(shares))
-    codes = [proc.wait() for _, _, proc in running]
+    try:
+        for p, share in enumerate(shares):
+            spec_path, result_path = work_dir / f"{name}.{p}.json", work_dir / f"{name}.{p}.result.json"
+            result_path.unlink(missing_ok=True)
+            write_json_atomic(spec_path, {"jobs": [jobs[i] for i in share], "threads": threads or 1,
+                                          "result": str(result_path), "label": f"process {p + 1}/{len(shares)}"},
+                              allow_nan=True)
+            command = [sys.executable, "-m", "pipelines.torchrun", str(spec_path)]
+            running.append((spec_path, result_path, subprocess.Popen(command, env=env)))
+        log.info("%s: %d jobs side by side in %d processes", name, len(jobs), len(shares))
+        codes = [proc.wait() for _, _, proc in running]
+    finally:  # interrupted (Ctrl-C, an error here): no process trains on unwatched
+        for _, _, proc in running:
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait()
     failed = [f"{spec} (exit code {code})" for (spec, result, _), code in zip(running, codes) if code != 0 or not result.is_file()]
     if failed:
         raise RuntimeError(f"{len(failed)} of {len(running)} training processes failed; see their output above (job specs: "
