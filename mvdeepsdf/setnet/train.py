@@ -207,8 +207,9 @@ def train_mv(
             raise RunError(f"{sweeps}: no training vehicles with sweeps, latents and targets (split {config.train_split!r})")
         log.info("stage two: %d training and %d validation vehicles", len(train), len(val))
         if dist.enabled and config.batch_vehicles < dist.world_size:
-            log.warning("batch_vehicles = %d < %d ranks: some ranks idle in every step (the result is the same)",
-                        config.batch_vehicles, dist.world_size)
+            log.warning("batch_vehicles = %d < %d ranks: some ranks idle in every step (the result is the same); "
+                        "one process trains as fast, or train several models side by side (python -m pipelines "
+                        "does: docs/scaling.md)", config.batch_vehicles, dist.world_size)
 
         torch.manual_seed(config.seed)
         model = MVDeepSDF(config.net).to(dev)
