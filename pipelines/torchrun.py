@@ -37,6 +37,16 @@ _RANK_ENV = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE", "GROUP_RANK
 """What torchrun tells its ranks; a side-by-side process must not see it."""
 
 
+def _check_launch(jobs: list[dict[str, Any]], processes: int, work_dir: Path) -> None:
+    """Raise ``ValueError`` for an unknown job kind or a process count below 1; make ``work_dir``."""
+    bad = [j.get("job") for j in jobs if j.get("job") not in _JOBS]
+    if bad:
+        raise ValueError(f"job must be one of {_JOBS}, got {bad[0]!r}")
+    if processes < 1:
+        raise ValueError(f"processes must be >= 1, got {processes}")
+    work_dir.mkdir(parents=True, exist_ok=True)
+
+
 def train_under_torchrun(
     name: str, jobs: list[dict[str, Any]], processes: int, work_dir: Path, threads: int = 0,
 ) -> list[dict[str, Any]]:
@@ -54,12 +64,7 @@ def train_under_torchrun(
     Raises:
         RuntimeError: torchrun exited with an error (its output went to this process's stderr).
     """
-    bad = [j.get("job") for j in jobs if j.get("job") not in _JOBS]
-    if bad:
-        raise ValueError(f"job must be one of {_JOBS}, got {bad[0]!r}")
-    if processes < 1:
-        raise ValueError(f"processes must be >= 1, got {processes}")
-    work_dir.mkdir(parents=True, exist_ok=True)
+    _check_launch(jobs, processes, work_dir)
     spec_path = work_dir / f"{name}.json"
     result_path = work_dir / f"{name}.result.json"
     result_path.unlink(missing_ok=True)
@@ -92,12 +97,7 @@ def train_side_by_side(
         RuntimeError: a process exited with an error (after the others finished; their output went to this
             process's stderr).
     """
-    bad = [j.get("job") for j in jobs if j.get("job") not in _JOBS]
-    if bad:
-        raise ValueError(f"job must be one of {_JOBS}, got {bad[0]!r}")
-    if processes < 1:
-        raise ValueError(f"processes must be >= 1, got {processes}")
-    work_dir.mkdir(parents=True, exist_ok=True)
+    _check_launch(jobs, processes, work_dir)
     env = {k: v for k, v in os.environ.items() if k not in _RANK_ENV}  # each process alone, even inside a torchrun
     env["OMP_NUM_THREADS"] = str(threads if threads > 0 else 1)
     shares = [list(range(p, len(jobs), processes)) for p in range(min(processes, len(jobs)))]
