@@ -5,8 +5,11 @@ and consumes their outcomes **in the order of the arguments**, writing shards an
 itself. So the output of a job does not depend on the executor, the number of workers or the
 order in which tasks finish: the same seed gives the same bytes with every executor.
 
-- ``local``: in this process (``workers <= 1``) or in ``workers`` spawned processes
-  (:mod:`multiprocessing`; embree, open3d and libigl hold threads, so never forked).
+- ``local``: in this process (``workers <= 1``), or in this process and ``workers - 1`` spawned
+  helpers (:mod:`multiprocessing`; embree, open3d and libigl hold threads, so never forked): the
+  helpers take the next tasks as they finish, and this process does the next one itself while the
+  task it must hand on next is still at a helper (it works from the first task, while the helpers
+  still import their modules).
 - ``ray``: every task is a Ray task (one CPU each) on the cluster at ``ray_address``, or on one
   already initialised in this process, or else on a Ray runtime started here with ``workers``
   CPUs, on the loopback address (and shut down afterwards). ``shared`` is put into the object store once. At most
@@ -67,7 +70,8 @@ class ExecutorConfig:
     kind: str = "local"
     """``local`` (this machine) or ``ray`` (a Ray cluster)."""
     workers: int = 1
-    """local: worker processes (1: in this process); ray: CPUs of the Ray runtime started on this
+    """local: processes doing the tasks, this one and ``workers - 1`` spawned helpers (1: this process
+    alone); ray: CPUs of the Ray runtime started on this
     machine when there is no ``ray_address`` and none is initialised (ignored otherwise)."""
     ray_address: str | None = None
     """Address of a running Ray cluster (``auto``, ``HOST:6379``, ``ray://HOST:10001``); None: start
@@ -172,12 +176,22 @@ def check_executor(config: ExecutorConfig) -> None:
             _reachable(config.ray_address)
 
 
-class LocalExecutor:
-    """Tasks in this process, or in ``workers`` spawned processes; outcomes in argument order.
+HELPER_QUEUE = 2
+"""Tasks each helper of a :class:`LocalExecutor` holds at most (so that it never waits for this process)."""
+LOCAL_AHEAD = 64
+"""How far past the next outcome to yield the calling process of a :class:`LocalExecutor` runs tasks."""
 
-    The processes are spawned by the first ``imap`` with more than one task and serve every later
+
+class LocalExecutor:
+    """Tasks in this process, or in it and ``workers - 1`` spawned helpers; outcomes in argument order.
+
+    The helpers are spawned by the first ``imap`` with more than one task and serve every later
     ``imap`` of the executor (several jobs can share them: a spawn imports the task's modules anew,
-    seconds on a busy machine); they end with the executor.
+    seconds on a busy machine); they end with the executor. Tasks are taken in argument order: each
+    helper holds at most :data:`HELPER_QUEUE` of them, and this process runs the next one whenever the
+    outcome it must yield next is not ready, up to :data:`LOCAL_AHEAD` tasks past it (which bounds the
+    finished outcomes it holds). A task run here must leave the process as it found it (the jobs'
+    tasks do: the torch ones set their thread count and restore it).
     """
 
     def __init__(self, config: ExecutorConfig) -> None:
@@ -200,11 +214,29 @@ class LocalExecutor:
                 value, failure = _guarded(fn, shared, arg)
                 yield Outcome(i, arg, value, failure)
             return
+        helpers = self.config.workers - 1
         if self._pool is None:
             ctx = mp.get_context("spawn")  # embree, open3d and libigl hold threads; never fork them
-            self._pool = self._stack.enter_context(ctx.Pool(processes=self.config.workers))
-        results = self._pool.imap(functools.partial(_guarded, fn, shared), args, chunksize=1)
-        for i, (arg, (value, failure)) in enumerate(zip(args, results)):
+            self._pool = self._stack.enter_context(ctx.Pool(processes=helpers))
+        task = functools.partial(_guarded, fn, shared)
+        at_helpers: dict[int, Any] = {}  # index -> AsyncResult
+        done_here: dict[int, tuple[Any, TaskFailure | None]] = {}
+        claimed = 0  # tasks 0 .. claimed - 1 are at a helper, done here, or yielded
+        for i, arg in enumerate(args):
+            while True:
+                while claimed < len(args) and sum(not r.ready() for r in at_helpers.values()) < HELPER_QUEUE * helpers:
+                    at_helpers[claimed] = self._pool.apply_async(task, (args[claimed],))
+                    claimed += 1
+                if i in done_here:
+                    value, failure = done_here.pop(i)
+                    break
+                waiting = at_helpers[i]
+                if waiting.ready() or claimed >= len(args) or claimed > i + LOCAL_AHEAD:
+                    value, failure = waiting.get()
+                    del at_helpers[i]
+                    break
+                done_here[claimed] = task(args[claimed])  # the helper still has task i: do the next one here
+                claimed += 1
             yield Outcome(i, arg, value, failure)
 
 

@@ -152,7 +152,7 @@ def _run_job(label: str, job, inputs, total: int, config, out: str, *, executor:
 
 ExecutorOpt = Annotated[str, typer.Option("--executor", help="Where instances are processed: local (this machine) or ray (a Ray cluster).")]
 RayAddressOpt = Annotated[Optional[str], typer.Option("--ray-address", help="Address of a running Ray cluster (auto, HOST:6379, ray://HOST:10001); default: start Ray here with --workers CPUs.")]
-WorkersOpt = Annotated[int, typer.Option(min=1, help="Worker processes (--executor ray without --ray-address: CPUs of the Ray runtime started here).")]
+WorkersOpt = Annotated[int, typer.Option(min=1, help="Worker processes, this one included (--executor ray without --ray-address: CPUs of the Ray runtime started here).")]
 OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Delete the output folder first.")]
 VerboseOpt = Annotated[bool, typer.Option("--verbose", "-v")]
 WORKERS = config_default(ExecutorConfig, "workers")

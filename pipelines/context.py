@@ -78,7 +78,7 @@ class RunContext:
     out: Path
     """The run folder DIR."""
     workers: Any = field(default=None, compare=False, repr=False)
-    """An open executor of :func:`torch_workers` spawned processes that every latent-fitting and meshing job
+    """An open executor of :func:`torch_workers` processes (this one and the rest spawned) that every latent-fitting and meshing job
     of the run shares (spawned once, at the first such job; :func:`pipelines.run.run_pipeline` opens it), or
     None: each job spawns its own (when ``torch_workers`` > 1) or runs in this process."""
 
@@ -187,7 +187,7 @@ def training_processes(ctx: RunContext) -> int:
 
 
 def fit_executor(ctx: RunContext) -> ExecutorConfig:
-    """Where the run's latent-fitting jobs fit their batches: in :func:`torch_workers` spawned processes of
+    """Where the run's latent-fitting jobs fit their batches: in :func:`torch_workers` processes (this one and the rest spawned) of
     one torch thread each when that is > 1 (the same latents, bit for bit, as this process with
     ``threads = 1``: :mod:`mvdeepsdf.fitting.job`; the run's shared :attr:`RunContext.workers` when open),
     else in this process."""

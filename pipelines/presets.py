@@ -92,7 +92,7 @@ class PipelineConfig:
     """torch CPU threads (0: torch's default; per process under ``train_processes``)."""
     torch_workers: int = 1
     """Processes of the latent-fitting and meshing jobs (latents, reconstruct, studies, real) on the CPU: > 1 fits
-    their batches and makes their meshes in that many spawned processes of one torch thread each (no step waits
+    their batches and makes their meshes in that many processes (this one and the rest spawned) of one torch thread each (no step waits
     for another, so they keep a busy machine's cores working where threads stall on each other): the same
     latents and meshes as this process with ``threads = 1`` (:func:`pipelines.context.torch_workers`; 1 on a
     GPU); not part of any stage's hash."""
