@@ -56,4 +56,3 @@ def comma_list(value: str) -> tuple[str, ...]:
     """A comma-separated option value as the tuple a config holds: items stripped, empty ones left out
     (``"Car, Van,"`` -> ``("Car", "Van")``, ``""`` -> ``()``)."""
     return tuple(item for item in (part.strip() for part in value.split(",")) if item)
-

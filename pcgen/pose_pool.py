@@ -75,13 +75,13 @@ def read_pose_pool(folder: str) -> PosePool:
     from data_manifests.opener import open_dataset
 
     dataset = open_dataset(folder, "sweeps")
-    table = dataset.read_table(["instance_id", "sweep_index", "azimuth_deg", "range", "height", "metres_per_unit"])
+    fields = ("azimuth_deg", "range", "height", "metres_per_unit")
+    table = dataset.read_table(["instance_id", "sweep_index", *fields])
     columns = {name: table.column(name).to_pylist() for name in table.column_names}
     by_track: dict[str, list[tuple[int, Pose]]] = {}
     for k, iid in enumerate(columns["instance_id"]):
-        values = [columns[name][k] for name in ("azimuth_deg", "range", "height", "metres_per_unit")]
-        bad = [name for name, v in zip(("azimuth_deg", "range", "height", "metres_per_unit"), values)
-               if v is None or not math.isfinite(v)]
+        values = [columns[name][k] for name in fields]
+        bad = [name for name, v in zip(fields, values) if v is None or not math.isfinite(v)]
         if bad or values[3] <= 0:
             raise PosePoolError(f"{dataset.location}: sweep {iid}/{columns['sweep_index'][k]}: "
                                 + (f"{', '.join(bad)} missing or not finite" if bad else "metres_per_unit <= 0")
