@@ -5,11 +5,11 @@ and consumes their outcomes **in the order of the arguments**, writing shards an
 itself. So the output of a job does not depend on the executor, the number of workers or the
 order in which tasks finish: the same seed gives the same bytes with every executor.
 
-- ``local``: in this process (``workers <= 1``), or in this process and ``workers - 1`` spawned
-  helpers (:mod:`multiprocessing`; embree, open3d and libigl hold threads, so never forked): the
-  helpers take the next tasks as they finish, and this process does the next one itself while the
-  task it must hand on next is still at a helper (it works from the first task, while the helpers
-  still import their modules).
+- ``local`` (:mod:`data_manifests.local_executor`): in this process (``workers <= 1``), or in this
+  process and ``workers - 1`` spawned helpers: the helpers take the next tasks as they finish, and
+  this process does the next one itself while the task it must hand on next is still at a helper.
+  A task whose helper dies (killed for memory, a crash in compiled code) is sent again, up to
+  ``max_retries`` more times, then fails as a ``WorkerCrashedError``; the other tasks go on.
 - ``ray``: every task is a Ray task (one CPU each) on the cluster at ``ray_address``, or on one
   already initialised in this process, or else on a Ray runtime started here with ``workers``
   CPUs, on the loopback address (and shut down afterwards). ``shared`` is put into the object store once. At most
@@ -29,9 +29,7 @@ install it before a job starts.
 from __future__ import annotations
 
 import contextlib
-import functools
 import logging
-import multiprocessing as mp
 import os
 import socket
 import traceback
@@ -48,6 +46,7 @@ __all__ = [
     "TaskFailure",
     "Outcome",
     "check_executor",
+    "guarded_call",
     "open_executor",
 ]
 
@@ -77,7 +76,8 @@ class ExecutorConfig:
     """Address of a running Ray cluster (``auto``, ``HOST:6379``, ``ray://HOST:10001``); None: start
     one here (Ray's own ``RAY_ADDRESS`` variable is honoured as ``ray.init`` does)."""
     max_retries: int = 2
-    """ray: further attempts of a task that raised or whose worker died."""
+    """Further attempts of a task whose worker died (local and ray) or that raised (ray only: a local
+    task that raises fails at once)."""
     window: int = 0
     """ray: tasks in flight at once; 0: twice the cluster's CPUs."""
 
@@ -136,7 +136,7 @@ class Outcome:
         return self.failure is None
 
 
-def _guarded(fn: Callable[[Any, Any], Any], shared: Any, arg: Any) -> tuple[Any, TaskFailure | None]:
+def guarded_call(fn: Callable[[Any, Any], Any], shared: Any, arg: Any) -> tuple[Any, TaskFailure | None]:
     """Run one task, turning an exception into a :class:`TaskFailure` (picklable, unlike some exceptions)."""
     try:
         return fn(shared, arg), None
@@ -174,70 +174,6 @@ def check_executor(config: ExecutorConfig) -> None:
         _import_ray()
         if config.ray_address is not None:
             _reachable(config.ray_address)
-
-
-HELPER_QUEUE = 2
-"""Tasks each helper of a :class:`LocalExecutor` holds at most (so that it never waits for this process)."""
-LOCAL_AHEAD = 64
-"""How far past the next outcome to yield the calling process of a :class:`LocalExecutor` runs tasks."""
-
-
-class LocalExecutor:
-    """Tasks in this process, or in it and ``workers - 1`` spawned helpers; outcomes in argument order.
-
-    The helpers are spawned by the first ``imap`` with more than one task and serve every later
-    ``imap`` of the executor (several jobs can share them: a spawn imports the task's modules anew,
-    seconds on a busy machine); they end with the executor. Tasks are taken in argument order: each
-    helper holds at most :data:`HELPER_QUEUE` of them, and this process runs the next one whenever the
-    outcome it must yield next is not ready, up to :data:`LOCAL_AHEAD` tasks past it (which bounds the
-    finished outcomes it holds). A task run here must leave the process as it found it (the jobs'
-    tasks do: the torch ones set their thread count and restore it).
-    """
-
-    def __init__(self, config: ExecutorConfig) -> None:
-        self.config = config
-        self._stack = contextlib.ExitStack()
-        self._pool: Any = None
-
-    def __enter__(self) -> LocalExecutor:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self._stack.close()  # terminates a pool whose tasks were not all consumed
-        self._pool = None
-
-    def imap(self, fn: Callable[[Any, Any], Any], args: Iterable[Any], shared: Any = None) -> Iterator[Outcome]:
-        """``fn(shared, arg)`` for every arg, yielded in order as :class:`Outcome`."""
-        args = list(args) if self.config.workers > 1 else args
-        if self.config.workers <= 1 or len(args) <= 1:
-            for i, arg in enumerate(args):
-                value, failure = _guarded(fn, shared, arg)
-                yield Outcome(i, arg, value, failure)
-            return
-        helpers = self.config.workers - 1
-        if self._pool is None:
-            ctx = mp.get_context("spawn")  # embree, open3d and libigl hold threads; never fork them
-            self._pool = self._stack.enter_context(ctx.Pool(processes=helpers))
-        task = functools.partial(_guarded, fn, shared)
-        at_helpers: dict[int, Any] = {}  # index -> AsyncResult
-        done_here: dict[int, tuple[Any, TaskFailure | None]] = {}
-        claimed = 0  # tasks 0 .. claimed - 1 are at a helper, done here, or yielded
-        for i, arg in enumerate(args):
-            while True:
-                while claimed < len(args) and sum(not r.ready() for r in at_helpers.values()) < HELPER_QUEUE * helpers:
-                    at_helpers[claimed] = self._pool.apply_async(task, (args[claimed],))
-                    claimed += 1
-                if i in done_here:
-                    value, failure = done_here.pop(i)
-                    break
-                waiting = at_helpers[i]
-                if waiting.ready() or claimed >= len(args) or claimed > i + LOCAL_AHEAD:
-                    value, failure = waiting.get()
-                    del at_helpers[i]
-                    break
-                done_here[claimed] = task(args[claimed])  # the helper still has task i: do the next one here
-                claimed += 1
-            yield Outcome(i, arg, value, failure)
 
 
 def _ray_call(fn: Callable[[Any, Any], Any], shared: Any, arg: Any) -> Any:
@@ -325,7 +261,7 @@ class RayExecutor:
             yield Outcome(i, arg, value, None)
 
 
-def open_executor(config: ExecutorConfig | None = None) -> LocalExecutor | RayExecutor:
+def open_executor(config: ExecutorConfig | None = None) -> Any:
     """The executor of ``config`` (default: local, in this process), to use as a context manager::
 
         with open_executor(ExecutorConfig("ray")) as ex:
@@ -333,4 +269,8 @@ def open_executor(config: ExecutorConfig | None = None) -> LocalExecutor | RayEx
                 ...
     """
     config = config or ExecutorConfig()
-    return RayExecutor(config) if config.kind == "ray" else LocalExecutor(config)
+    if config.kind == "ray":
+        return RayExecutor(config)
+    from .local_executor import LocalExecutor  # imports this module
+
+    return LocalExecutor(config)

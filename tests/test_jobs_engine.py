@@ -9,6 +9,9 @@ alone, a damaged one redone from its first damaged shard, tasks writing their ow
 from __future__ import annotations
 
 import hashlib
+import multiprocessing
+import os
+import signal
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +43,10 @@ def _toy(item: ToyItem, payload: int, split: str):
     """``payload`` rows of one item, its source record and one side file (``side/<id>.txt``)."""
     if item.instance_id.startswith("bad"):
         raise InstanceError(f"{item.source}: cannot be used")
+    if item.instance_id.startswith("a-crash"):  # a helper killed while on it (the kernel's OOM killer, say)
+        if multiprocessing.parent_process() is None:
+            raise InstanceError("a crash item may only run in a helper process")
+        os.kill(os.getpid(), signal.SIGKILL)
     n = int(item.instance_id[-1]) % payload + 1
     rows = [
         {"instance_id": item.instance_id, "sweep_index": i, "kind": "sweep", "latent": [float(i), float(n)],
@@ -81,6 +88,18 @@ def test_same_bytes_for_any_worker_count_and_failures_recorded(tmp_path):
     m = Manifest.load(tmp_path / "a")
     assert m.status == "complete" and m.created_by == "toy 1.0" and m.shard_keys() == ["car0", "car1", "car2", "car3", "car4"]
     assert (tmp_path / "a" / "side" / "car2.txt").read_text() == "car2 all\n"
+
+
+def test_a_helper_killed_on_an_instance_is_that_instances_failure(tmp_path):
+    """The job goes on past a helper that dies: the instance it ran is retried, then recorded as a
+    WorkerCrashedError; every other instance is written, the shards as a run without it."""
+    run_instance_job(ITEMS, JOB, tmp_path / "ref", max_rows=4)
+    crash = ToyItem("a-crash", "mem://a-crash")  # sorts first: the helper's first task
+    s = run_instance_job([crash, *ITEMS], JOB, tmp_path / "o", JobOptions(workers=2, max_rows=4))
+    assert s.done == 5 and s.failed == 2
+    (failure,) = [f for f in s.failures if f["instance_id"] == "a-crash"]
+    assert failure["reason"].startswith("WorkerCrashedError: the helper process running this task was killed by SIGKILL")
+    assert _shards(tmp_path / "o") == _shards(tmp_path / "ref")
 
 
 def test_resume_after_an_interruption_gives_the_same_bytes(tmp_path):
