@@ -105,3 +105,13 @@ def test_an_unpicklable_value_is_that_tasks_failure():
 
 def _lambda_at_zero(_: None, x: int):
     return (lambda: x) if x == 0 and _in_helper() else x
+
+
+def test_a_second_imap_after_one_stopped_early():
+    """Outcomes of tasks an abandoned imap left at the helper are dropped, not taken for the next imap's."""
+    with open_executor(ExecutorConfig(workers=2)) as pool:
+        first = pool.imap(_task, range(10), shared=100)
+        assert next(first).value[0] == 0
+        first.close()
+        outcomes = list(pool.imap(_task, range(8), shared=1))
+    assert [o.value[0] for o in outcomes if o.ok] == [0, 1, 2, 3, 4, 6, 7] and not outcomes[5].ok
