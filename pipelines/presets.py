@@ -160,7 +160,8 @@ PIPELINE_PRESETS: dict[str, PipelineConfig] = {
     # other: the decoder trains on two torchrun ranks of one thread (1.4x on a quiet VM, 0.9x on a busy one,
     # where two threads lose 0.6x), the five MV-DeepSDF models side by side in two processes, and the latents
     # and meshes are made in two processes of one thread (torch_workers: the same bits as one process).
-    # 36 minutes on the quiet 2-core VM on 2026-12-21 (52.5 on a busier spell, MV-DeepSDF then under torchrun);
+    # 36 minutes on the quiet 2-core VM on 2026-12-21 (52.5 on a busier spell, MV-DeepSDF then under torchrun),
+    # 24.1 on the faster 2-core VM of 2026-12-24 (same table);
     # about 100 on a busy one (docs/benchmarks.md, "The cpu pipeline run" and "Where the cpu pipeline's time goes").
     # MV-DeepSDF starts at the mean-latent baseline (mv_head_init): with 36 training vehicles the paper's
     # default initialisation never learns to pass the sweep latents through (docs/benchmarks.md).
