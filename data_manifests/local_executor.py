@@ -17,6 +17,7 @@ so a job's output does not depend on the number of workers.
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 import multiprocessing.connection
 import pickle
@@ -30,6 +31,8 @@ from typing import Any
 from .executor import ExecutorConfig, Outcome, TaskFailure, guarded_call
 
 __all__ = ["HELPER_QUEUE", "LOCAL_AHEAD", "LocalExecutor"]
+
+log = logging.getLogger(__name__)
 
 HELPER_QUEUE = 2
 """Tasks each helper holds at most (so that it never waits for this process)."""
@@ -246,10 +249,13 @@ class _HelpedRun:
             running = held.pop(0)
             attempts = self.crashes.get(running, 0) + 1
             self.crashes[running] = attempts
-            if attempts <= self.executor.config.max_retries:
+            total = self.executor.config.max_retries + 1
+            if attempts < total:
+                log.warning("task %d: its helper process %s; sending it to a new helper (attempt %d of %d)",
+                            running, reason, attempts + 1, total)
                 held.append(running)
             else:
                 message = (f"the helper process running this task {reason}, on each of {attempts} attempt(s); "
                            "if it ran out of memory, use fewer --workers or a machine with more memory")
-                self.finished[running] = (None, TaskFailure("WorkerCrashedError", message, attempts))
+                self.finished[running] = (None, TaskFailure("WorkerCrashedError", message, attempts, message))
         self.unsent = deque(sorted([*self.unsent, *held]))

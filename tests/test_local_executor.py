@@ -70,10 +70,11 @@ def test_one_worker_or_one_task_runs_here():
 
 
 @pytest.mark.parametrize("ahead", [64, 2])
-def test_a_helper_that_dies_fails_its_task_after_the_retries(monkeypatch, ahead):
+def test_a_helper_that_dies_fails_its_task_after_the_retries(monkeypatch, caplog, ahead):
     """Tasks 0 and 7 kill every helper that runs them (this process never runs a task that crashed a
     helper): both fail after 1 + max_retries attempts, naming the signal; the rest come back in order."""
     monkeypatch.setattr(local_executor, "LOCAL_AHEAD", ahead)
+    caplog.set_level("WARNING", logger="data_manifests.local_executor")
     with open_executor(ExecutorConfig(workers=2, max_retries=1)) as pool:
         outcomes = list(pool.imap(_dies_at, range(12), shared=({0, 7}, "")))
         after = list(pool.imap(_task, range(6), shared=2))  # the replacement helper works on
@@ -83,6 +84,7 @@ def test_a_helper_that_dies_fails_its_task_after_the_retries(monkeypatch, ahead)
     for failure in failed.values():
         assert failure.type == "WorkerCrashedError" and failure.attempts == 2
         assert "SIGKILL" in failure.message and "fewer --workers" in failure.message
+    assert "task 0: its helper process was killed by SIGKILL" in caplog.text and "(attempt 2 of 2)" in caplog.text
     assert [o.value[0] for o in outcomes if o.ok] == [x for x in range(12) if x not in failed]
     assert [o.value[0] for o in after if o.ok] == [0, 2, 4, 6, 8] and len({o.value[1] for o in after if o.ok}) == 2
 
