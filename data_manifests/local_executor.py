@@ -6,7 +6,7 @@ pipe for tasks and one for outcomes. It runs the tasks it is sent in the order s
 oldest one it holds. That is what makes a dead helper (killed for memory, a crash in compiled code)
 an error of one task instead of a hang: its task is sent to a helper again (a new one replaces the
 dead), up to ``max_retries`` more times, and then comes back as a ``WorkerCrashedError``
-:class:`~data_manifests.executor.TaskFailure` while the other tasks go on. A task that crashed a
+:class:`~data_manifests.executor_types.TaskFailure` while the other tasks go on. A task that crashed a
 helper is never run in this process, whose death would end the job.
 
 This process runs the next task itself whenever the outcome it must yield next is still at a helper
@@ -28,7 +28,7 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
-from .executor import ExecutorConfig, Outcome, TaskFailure, guarded_call
+from .executor_types import ExecutorConfig, Outcome, TaskFailure, guarded_call
 
 __all__ = ["HELPER_QUEUE", "LOCAL_AHEAD", "LocalExecutor"]
 
@@ -157,7 +157,7 @@ class LocalExecutor:
         self._helpers = []
 
     def imap(self, fn: Callable[[Any, Any], Any], args: Iterable[Any], shared: Any = None) -> Iterator[Outcome]:
-        """``fn(shared, arg)`` for every arg, yielded in order as :class:`~data_manifests.executor.Outcome`."""
+        """``fn(shared, arg)`` for every arg, yielded in order as :class:`~data_manifests.executor_types.Outcome`."""
         args = list(args) if self.config.workers > 1 else args
         if self.config.workers <= 1 or len(args) <= 1:
             for i, arg in enumerate(args):
