@@ -244,7 +244,7 @@ class _HelpedRun:
         running_ours = bool(dead.held) and dead.held[0][0] == self.job_id
         reason = _exit_reason(dead.process.exitcode)
         dead.kill()
-        self.helpers[k] = self.executor._helpers[k] = _Helper(mp.get_context("spawn"))
+        self.helpers[k] = _Helper(mp.get_context("spawn"))  # the executor's own list: later imaps use it too
         if running_ours:
             running = held.pop(0)
             attempts = self.crashes.get(running, 0) + 1
