@@ -23,11 +23,12 @@ time (user + system) beside it:
 
 Printed side by side: per instance / floor, render(M) / naive(M). With ``--root`` (repeatable)
 the whole-process runs of 1 time other checkouts (e.g. ``git worktree add /tmp/base HEAD``) with
-this interpreter, interleaved so a change in the machine's load falls on all of them alike; the
-naive loop and 2-4 use this checkout.
+this interpreter, and with ``--workers 1,2`` each of them with each worker count (a column each),
+interleaved so a change in the machine's load falls on all of them alike; the naive loop and 2-4
+use this checkout. (The CPU time of a column with helpers counts the helpers too.)
 
 Run: ``python benchmarks/bench_render.py [--instances 40] [--naive 60] [--repeats 3] [--lidar waymo]
-[--sweeps 6] [--breakdown 12] [--backends open3d,embreex] [--root CHECKOUT ...] [--meshes-dir DIR]``.
+[--sweeps 6] [--breakdown 12] [--backends open3d,embreex] [--root CHECKOUT ...] [--workers 1,2] [--meshes-dir DIR]``.
 """
 
 from __future__ import annotations
@@ -101,9 +102,9 @@ def timed_run(argv: list[str], cwd: Path, env: dict[str, str], out: Path | None 
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
-def render_argv(folder: Path, out: Path, lidar: str, sweeps: int) -> list[str]:
+def render_argv(folder: Path, out: Path, lidar: str, sweeps: int, workers: int = 1) -> list[str]:
     return ["-m", "pcgen.cli", "render", "--meshes", str(folder), "--out", str(out), "--lidar", lidar,
-            "--sweeps", str(sweeps)]
+            "--sweeps", str(sweeps), "--workers", str(workers)]
 
 
 def naive_loop(folder: str, lidar_name: str, sweeps: int, seed: int = 0) -> int:
@@ -253,6 +254,8 @@ def main() -> None:
     parser.add_argument("--root", type=Path, action="append",
                         help="checkout whose `pcgen render` is timed (default: this one); repeat to compare checkouts")
     parser.add_argument("--meshes-dir", type=Path, help="keep the exported meshes here (reused when present)")
+    parser.add_argument("--workers", default="1", help="`pcgen render --workers` of the whole processes, comma-separated "
+                        "(e.g. 1,2): a column per checkout and worker count")
     parser.add_argument("--naive-child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.naive_child:
@@ -275,21 +278,23 @@ def main() -> None:
         sizes = [f.stat().st_size for f in files]
         print(f"meshes: {len(files)} procedural vehicles exported to binary PLY ({np.mean(sizes) / 1e3:.0f} kB each; "
               f"export {export_s:.1f} s, not timed); --lidar {args.lidar}, {args.sweeps} sweeps; best of {args.repeats}")
-        for i, root in enumerate(roots):
-            print(f"  [{i}] {root}")
+        workers = [int(w) for w in args.workers.split(",")]
+        columns = [(root, w) for root in roots for w in workers]  # a column per checkout and worker count
+        for i, (root, w) in enumerate(columns):
+            print(f"  [{i}] {root}, --workers {w}")
 
         # 1 and 3: whole processes, the checkouts interleaved.
         runs = [(f"pcgen render, {k} mesh{'es' if k > 1 else ''}", k) for k in (1, n, 2 * n, m)]
-        best = {(label, i): (float("inf"), float("inf")) for label, _ in runs for i in range(len(roots))}
+        best = {(label, i): (float("inf"), float("inf")) for label, _ in runs for i in range(len(columns))}
         naive_best = (float("inf"), float("inf"))
         naive_argv = [str(Path(__file__).resolve()), "--naive-child", str(sets[m]), "--lidar", args.lidar,
                       "--sweeps", str(args.sweeps)]
-        for i, root in enumerate(roots):  # warm-up: bytecode and page caches
-            timed_run(render_argv(sets[1], tmp / "out", args.lidar, args.sweeps), root, env, tmp / "out")
+        for root, w in columns:  # warm-up: bytecode (the helpers' modules too) and page caches
+            timed_run(render_argv(sets[n], tmp / "out", args.lidar, args.sweeps, w), root, env, tmp / "out")
         for _ in range(args.repeats):
             for label, k in runs:
-                for i, root in enumerate(roots):
-                    wall, cpu = timed_run(render_argv(sets[k], tmp / "out", args.lidar, args.sweeps), root, env, tmp / "out")
+                for i, (root, w) in enumerate(columns):
+                    wall, cpu = timed_run(render_argv(sets[k], tmp / "out", args.lidar, args.sweeps, w), root, env, tmp / "out")
                     old = best[(label, i)]
                     best[(label, i)] = (min(old[0], wall), min(old[1], cpu))
             wall, cpu = timed_run(naive_argv, ROOT, env)
@@ -304,17 +309,17 @@ def main() -> None:
             wall, cpu = best[(label, i)]
             return f"{wall:7.2f} ({cpu:6.2f})"
 
-        print("\nwhole processes: wall s (CPU s)" + "".join(f"{f'[{i}]':>18}" for i in range(len(roots))))
+        print("\nwhole processes: wall s (CPU s)" + "".join(f"{f'[{i}]':>18}" for i in range(len(columns))))
         for label, _ in runs:
-            print(f"  {label:<32}" + "".join(f"{cell(i, label):>18}" for i in range(len(roots))))
+            print(f"  {label:<32}" + "".join(f"{cell(i, label):>18}" for i in range(len(columns))))
         print(f"  {f'naive loop, {m} meshes':<32}{naive_best[0]:7.2f} ({naive_best[1]:6.2f})  (this checkout)")
-        per = [(best[(runs[2][0], i)][0] - best[(runs[1][0], i)][0]) / n for i in range(len(roots))]
-        per_cpu = [(best[(runs[2][0], i)][1] - best[(runs[1][0], i)][1]) / n for i in range(len(roots))]
+        per = [(best[(runs[2][0], i)][0] - best[(runs[1][0], i)][0]) / n for i in range(len(columns))]
+        per_cpu = [(best[(runs[2][0], i)][1] - best[(runs[1][0], i)][1]) / n for i in range(len(columns))]
         print(f"  {f'one more instance ({2 * n} - {n}) / {n}':<32}"
               + "".join(f"{f'{p * 1e3:6.1f} ms ({c * 1e3:5.1f})':>18}" for p, c in zip(per, per_cpu)))
         print(f"  {'per instance / Embree floor':<32}" + "".join(f"{p / floor:18.2f}" for p in per))
         print(f"  {f'render / naive loop, {m} meshes':<32}"
-              + "".join(f"{best[(runs[3][0], i)][0] / naive_best[0]:18.2f}" for i in range(len(roots))))
+              + "".join(f"{best[(runs[3][0], i)][0] / naive_best[0]:18.2f}" for i in range(len(columns))))
 
         for backend, parts in all_parts.items():
             own = parts["build"] + parts["cast"]
