@@ -133,7 +133,8 @@ class _Helper:
 class LocalExecutor:
     """Tasks in this process, or in it and ``workers - 1`` spawned helpers; outcomes in argument order.
 
-    The helpers are spawned by the first ``imap`` with more than one task and serve every later
+    The helpers are spawned by the first ``imap`` with more than one task (no more than it has tasks
+    beside the one this process takes; a later, longer ``imap`` adds the rest) and serve every later
     ``imap`` of the executor (several jobs can share them: a spawn imports the task's modules anew,
     seconds on a busy machine); they end with the executor. A task run here must leave the process as
     it found it (the jobs' tasks do: the torch ones set their thread count and restore it).
@@ -166,10 +167,13 @@ class LocalExecutor:
             return
         yield from _HelpedRun(self, fn, args, shared).outcomes()
 
-    def _spawned(self) -> list[_Helper]:
-        if not self._helpers:
+    def _spawned(self, tasks: int) -> list[_Helper]:
+        """The helpers, spawned as needed: ``workers - 1``, but never more than ``tasks - 1`` (this
+        process takes a task too), so a short job does not start processes it cannot use."""
+        wanted = min(self.config.workers - 1, tasks - 1)
+        if len(self._helpers) < wanted:
             ctx = mp.get_context("spawn")
-            self._helpers = [_Helper(ctx) for _ in range(self.config.workers - 1)]
+            self._helpers.extend(_Helper(ctx) for _ in range(wanted - len(self._helpers)))
         return self._helpers
 
 
@@ -178,7 +182,7 @@ class _HelpedRun:
 
     def __init__(self, executor: LocalExecutor, fn: Callable[[Any, Any], Any], args: list[Any], shared: Any) -> None:
         self.executor = executor
-        self.helpers = executor._spawned()
+        self.helpers = executor._spawned(len(args))
         executor._jobs += 1
         self.job_id = executor._jobs
         self.job = pickle.dumps((fn, shared), protocol=pickle.HIGHEST_PROTOCOL)  # once, not once per task
@@ -214,11 +218,15 @@ class _HelpedRun:
     def _dispatch(self) -> None:
         for helper in self.helpers:
             while len(helper.held) < HELPER_QUEUE and self.unsent:
-                index = self.unsent.popleft()
-                if helper.job != self.job_id:
-                    helper.send(("job", self.job))
-                    helper.job = self.job_id
-                helper.send(("task", self.job_id, index, pickle.dumps(self.args[index], protocol=pickle.HIGHEST_PROTOCOL)))
+                index = self.unsent[0]
+                try:
+                    if helper.job != self.job_id:
+                        helper.send(("job", self.job))
+                        helper.job = self.job_id
+                    helper.send(("task", self.job_id, index, pickle.dumps(self.args[index], protocol=pickle.HIGHEST_PROTOCOL)))
+                except (BrokenPipeError, ConnectionResetError):  # it died: _collect sees it and replaces it
+                    break
+                self.unsent.popleft()
                 helper.held.append((self.job_id, index))
 
     def _collect(self, block: bool) -> None:
@@ -227,6 +235,9 @@ class _HelpedRun:
             waitables = [h.outcomes for h in self.helpers] + [h.process.sentinel for h in self.helpers]
             mp.connection.wait(waitables)
         for k, helper in enumerate(self.helpers):
+            # Dead before the outcomes are read, so that every outcome it sent is read: its running
+            # task is then the oldest it still holds, never one that had finished.
+            dead = helper.process.exitcode is not None
             try:
                 while helper.outcomes.poll():
                     job_id, index, value, failure = helper.outcomes.recv()
@@ -235,7 +246,7 @@ class _HelpedRun:
                         self.finished[index] = (value, failure)
             except (EOFError, OSError):
                 pass
-            if helper.process.exitcode is not None:
+            if dead:
                 self._replace(k, helper)
 
     def _replace(self, k: int, dead: _Helper) -> None:

@@ -117,3 +117,11 @@ def test_a_second_imap_after_one_stopped_early():
         first.close()
         outcomes = list(pool.imap(_task, range(8), shared=1))
     assert [o.value[0] for o in outcomes if o.ok] == [0, 1, 2, 3, 4, 6, 7] and not outcomes[5].ok
+
+
+def test_no_more_helpers_than_a_job_can_use():
+    with open_executor(ExecutorConfig(workers=6)) as pool:
+        assert [o.value[0] for o in pool.imap(_task, range(3), shared=1)] == [0, 1, 2]
+        assert len(pool._helpers) == 2  # 3 tasks: this process and two helpers
+        assert [o.value[0] for o in pool.imap(_task, range(7), shared=1) if o.ok] == [0, 1, 2, 3, 4, 6]
+        assert len(pool._helpers) == 5
