@@ -289,8 +289,8 @@ def _dispatched_simd_targets() -> list[str]:
 @pytest.mark.parametrize("math", ["default", "baseline"])
 def test_fresh_process_gives_same_bytes(vehicles, math) -> None:
     """A new process gives the same bytes; so does one with numpy's optional vector math switched off
-    (its AVX512 and AVX2 kernels of power, exp, log, ... differ in the last bits from the baseline's,
-    so generator code using them would give each CPU its own meshes: docs/reliability.md)."""
+    (its AVX512 kernels of power, exp, log, ..., and its AVX2 tanh, differ in the last bits from the
+    baseline's, so generator code using them would give each CPU its own meshes: docs/reliability.md)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")]))}
     if math == "baseline":
         targets = _dispatched_simd_targets()

@@ -109,7 +109,7 @@ def _outline(p: VehicleParams, profile: np.ndarray, x: np.ndarray) -> tuple[np.n
     u_f = np.clip((x - x_front) / max(p.length - x_front, 1e-6), 0.0, 1.0)
     u_r = np.clip((x_rear - x) / max(x_rear, 1e-6), 0.0, 1.0)
     # u * sqrt(u), not u**1.5: numpy's power differs in the last bits between its AVX512 and other
-    # code paths, and so would every mesh; sqrt and products are exact IEEE operations everywhere.
+    # code paths, and so would every mesh; sqrt and products are correctly rounded on every CPU.
     z_bot = gc + (p.front_underside_height - gc) * (u_f * np.sqrt(u_f)) + (p.rear_underside_height - gc) * (u_r * np.sqrt(u_r))
     z_bot = z_bot + _round_off(_CHIN_RADIUS, d_front) + _round_off(_CHIN_RADIUS, x)
 
