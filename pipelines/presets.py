@@ -174,8 +174,8 @@ PIPELINE_PRESETS: dict[str, PipelineConfig] = {
     # Real shapes: the cpu preset's models on the 79 ApolloCar3D CAD cars (63 train, 16 test). These meshes are
     # open, so the SDF signs of each training car are checked by a flood fill and the cars that fail it (5 of 79
     # at 1 %) are left out of the decoder's training. Fewer decoder epochs (63 shapes, 16 steps an epoch) and
-    # no studies keep it near an hour on 2 cores (58 min with --real, 2026-12-21; MV-DeepSDF's 5.6 of them
-    # since run side by side in the two torch_workers processes, the same weights).
+    # no studies keep it near an hour on 2 cores (58 min with --real on 2026-12-21, MV-DeepSDF's 5.6 of them since
+    # run side by side in the two torch_workers processes, the same weights; 35.4 min on the faster VM of 2026-12-24).
     "apollo": PipelineConfig(
         name="apollo", dataset="apollo_cars", sdf_samples=100_000, sdf_sign_check=0.01, decoder_preset="cpu",
         decoder_epochs=600, mv_epochs=40, mv_lr=3e-4, mv_feature_size=512, mv_first_width=128, mv_points=256,
