@@ -90,7 +90,7 @@ def _exit_reason(exitcode: int | None) -> str:
             name = signal.Signals(-exitcode).name
         except ValueError:
             name = f"signal {-exitcode}"
-        hint = " (SIGKILL: often the kernel's out-of-memory killer)" if -exitcode == signal.SIGKILL else ""
+        hint = " (often the kernel's out-of-memory killer)" if -exitcode == signal.SIGKILL else ""
         return f"was killed by {name}{hint}"
     return f"exited with code {exitcode}"
 
@@ -110,9 +110,6 @@ class _Helper:
         self.outcomes = outcome_out
         self.held: deque[tuple[int, int]] = deque()
         self.job: int | None = None  # the job (imap) it was sent last
-
-    def send(self, message: tuple) -> None:
-        self.tasks.send(message)
 
     def stop(self) -> None:
         self.tasks.close()  # the helper's end of the task pipe: it finishes what it holds and exits
@@ -221,9 +218,9 @@ class _HelpedRun:
                 index = self.unsent[0]
                 try:
                     if helper.job != self.job_id:
-                        helper.send(("job", self.job))
+                        helper.tasks.send(("job", self.job))
                         helper.job = self.job_id
-                    helper.send(("task", self.job_id, index, pickle.dumps(self.args[index], protocol=pickle.HIGHEST_PROTOCOL)))
+                    helper.tasks.send(("task", self.job_id, index, pickle.dumps(self.args[index], protocol=pickle.HIGHEST_PROTOCOL)))
                 except (BrokenPipeError, ConnectionResetError):  # it died: _collect sees it and replaces it
                     break
                 self.unsent.popleft()

@@ -40,14 +40,21 @@ def installed_versions() -> str:
 
     names = ("manifold3d", "numpy", "trimesh")
     text = ", ".join(f"{n} {version(n)}" for n in names) + f", python {platform.python_version()} on {platform.machine()}"
-    try:  # numpy picks its vector math by CPU (e.g. AVX512 or not): one more thing the bytes may depend on
+    found = simd_targets()  # numpy picks its vector math by CPU: one more thing the bytes may depend on
+    if found is not None:
+        text += f", numpy SIMD targets on this CPU: {', '.join(found) or 'baseline only'}"
+    return text
+
+
+def simd_targets() -> list[str] | None:
+    """numpy's optional vector-math targets this CPU runs (e.g. X86_V3, X86_V4, AVX512_ICL); None where
+    this numpy does not say."""
+    try:
         from numpy._core import _multiarray_umath as umath
 
-        found = [t for t in umath.__cpu_dispatch__ if umath.__cpu_features__.get(t)]
-        text += f", numpy SIMD targets on this CPU: {', '.join(found) or 'baseline only'}"
+        return [t for t in umath.__cpu_dispatch__ if umath.__cpu_features__.get(t)]
     except (ImportError, AttributeError):
-        pass
-    return text
+        return None
 
 
 def compute(cases: list[list[int]]) -> dict[str, str]:

@@ -279,13 +279,6 @@ def test_rebuild_is_byte_identical(vehicles) -> None:
     assert mesh_digest(c) != mesh_digest(a)
 
 
-def _dispatched_simd_targets() -> list[str]:
-    """numpy's optional vector-math targets this CPU runs (e.g. X86_V3, X86_V4, AVX512_ICL)."""
-    from numpy._core import _multiarray_umath as umath
-
-    return [t for t in umath.__cpu_dispatch__ if umath.__cpu_features__.get(t)]
-
-
 @pytest.mark.parametrize("math", ["default", "baseline"])
 def test_fresh_process_gives_same_bytes(vehicles, math) -> None:
     """A new process gives the same bytes; so does one with numpy's optional vector math switched off
@@ -293,9 +286,9 @@ def test_fresh_process_gives_same_bytes(vehicles, math) -> None:
     baseline's, so generator code using them would give each CPU its own meshes: docs/reliability.md)."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")]))}
     if math == "baseline":
-        targets = _dispatched_simd_targets()
+        targets = _refresh_script().simd_targets()
         if not targets:
-            pytest.skip("numpy runs only its baseline vector math on this CPU: nothing to switch off")
+            pytest.skip("numpy runs only its baseline vector math on this CPU (or does not say): nothing to switch off")
         env["NPY_DISABLE_CPU_FEATURES"] = " ".join(targets)
     code = (
         "import hashlib, json\n"
